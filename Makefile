@@ -1,0 +1,51 @@
+# The two commands a newcomer runs (see README.md): `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# Where the CMU data lives; tests and the demo read it from here.
+MOTIOND_DATA ?= $(abspath ../shared/data)
+export MOTIOND_DATA
+
+.PHONY: demo test lint typecheck unit wheel-check clean
+
+$(BIN)/motiond: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+demo: $(BIN)/motiond
+	$(BIN)/motiond describe \
+	  $(MOTIOND_DATA)/cmu/35/35_01.amc $(MOTIOND_DATA)/cmu/16/16_15.amc $(MOTIOND_DATA)/cmu/02/02_01.amc \
+	  $(MOTIOND_DATA)/cmu/10/10_01.amc $(MOTIOND_DATA)/cmu/10/10_02.amc \
+	  $(MOTIOND_DATA)/cmu/64/64_01.amc $(MOTIOND_DATA)/cmu/64/64_02.amc
+
+test: lint typecheck unit wheel-check
+
+lint: $(BIN)/motiond
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+# mypy cannot follow the editable install's import hook, so it checks a tree of
+# links that has the installed package's shape: motiond/{models,trainer,daemon}.
+typecheck: $(BIN)/motiond
+	rm -rf build/typecheck && mkdir -p build/typecheck/motiond
+	ln -s $(CURDIR)/src/motiond/* build/typecheck/motiond/
+	ln -s $(CURDIR)/models build/typecheck/motiond/models
+	ln -s $(CURDIR)/trainer build/typecheck/motiond/trainer
+	ln -s $(CURDIR)/daemon build/typecheck/motiond/daemon
+	cd build/typecheck && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p motiond
+
+unit: $(BIN)/motiond
+	$(BIN)/pytest
+
+# The built wheel must work on its own: install it into a fresh venv and run it.
+wheel-check: $(BIN)/motiond
+	rm -rf build/wheel-check && mkdir -p build/wheel-check
+	$(BIN)/python -m pip wheel --quiet --no-deps --wheel-dir build/wheel-check .
+	$(PYTHON) -m venv build/wheel-check/venv
+	build/wheel-check/venv/bin/python -m pip install --quiet build/wheel-check/motiond-*.whl
+	cd build/wheel-check && venv/bin/python ../../tests/wheel_smoke.py
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info

@@ -1,0 +1,1 @@
+"""Online side of motiond: the streaming recogniser (``motiond serve``)."""

@@ -1,0 +1,31 @@
+"""What a trained motiond model is; shared by the trainer and the daemon.
+
+Pure numpy/scipy: no sockets, no onnxruntime, no metrics.
+"""
+
+from motiond.models.distances import distance_matrix, max_normalize, nearest_other
+from motiond.models.invariants import (
+    RULES,
+    SlidingMoments,
+    curve_invariants,
+    scale_normalize,
+    sliding_invariants,
+)
+from motiond.models.motion import CHANNEL_AXES, Motion, split_channel
+from motiond.models.preprocess import Preprocessor, PreprocessStream
+
+__all__ = [
+    "CHANNEL_AXES",
+    "RULES",
+    "Motion",
+    "PreprocessStream",
+    "Preprocessor",
+    "SlidingMoments",
+    "curve_invariants",
+    "distance_matrix",
+    "max_normalize",
+    "nearest_other",
+    "scale_normalize",
+    "sliding_invariants",
+    "split_channel",
+]

@@ -1,0 +1,189 @@
+"""Anti-aliased resampling from any frame rate to any other.
+
+Each output frame ``n`` sits at input position ``c = n * rate_in / rate_out``
+(frame 0 stays frame 0) and is a weighted sum of the input frames within
+``half_width`` seconds of it. The weights are a Kaiser-windowed sinc low-pass
+at ``cutoff * min(rate_in, rate_out) / 2``, normalised to sum to 1 so that a
+constant signal stays exactly constant. Past either end the edge frame is
+repeated. The batch form (:func:`resample`) and the streaming form
+(:class:`StreamResampler`) use the same weights, so a stream resampled frame by
+frame equals the batch result.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+
+from motiond.errors import SpecError
+
+FloatArray = NDArray[np.float64]
+
+#: Pass band edge as a fraction of the lower Nyquist rate.
+CUTOFF = 0.8
+#: Zero crossings of the sinc kept on each side (sets filter length and latency).
+ZERO_CROSSINGS = 5
+#: Kaiser window shape. With these settings, 120 -> 40 Hz passes 10 Hz at 0.998
+#: and 25 Hz (which would alias to 15 Hz) at 6e-4.
+KAISER_BETA = 6.0
+
+
+def _check_rates(rate_in: float, rate_out: float) -> None:
+    for name, rate in (("rate_in", rate_in), ("rate_out", rate_out)):
+        if not (math.isfinite(rate) and rate > 0):
+            raise SpecError(f"{name} must be a positive frame rate in Hz, got {rate!r}")
+
+
+def kernel_half_width(rate_in: float, rate_out: float) -> int:
+    """Input frames on each side of an output frame that carry weight."""
+    _check_rates(rate_in, rate_out)
+    fc = CUTOFF * 0.5 * min(rate_in, rate_out)
+    return math.ceil(ZERO_CROSSINGS / (2.0 * fc) * rate_in)
+
+
+def n_output_frames(n_in: int, rate_in: float, rate_out: float) -> int:
+    """Output frames for ``n_in`` input frames: those at or before the last input."""
+    if n_in <= 0:
+        return 0
+    # The small slack keeps e.g. 3 frames at 120 Hz -> 40 Hz from losing frame 1 to rounding.
+    return math.floor((n_in - 1) * rate_out / rate_in + 1e-9) + 1
+
+
+def output_weights(
+    n: NDArray[np.int64], rate_in: float, rate_out: float
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """Input indices and weights of output frames ``n``.
+
+    Parameters
+    ----------
+    n : (N,) int array
+        Output frame numbers.
+
+    Returns
+    -------
+    index : (N, K) int array
+        Input frame numbers (not yet clamped to the input's range).
+    weight : (N, K) float array
+        Rows sum to 1.
+    """
+    _check_rates(rate_in, rate_out)
+    fc = CUTOFF * 0.5 * min(rate_in, rate_out)
+    half = kernel_half_width(rate_in, rate_out)
+    centre = np.asarray(n, dtype=np.float64) * (rate_in / rate_out)
+    base = np.floor(centre + 1e-9).astype(np.int64)
+    index = base[:, None] + np.arange(-half, half + 1, dtype=np.int64)[None, :]
+    t = (centre[:, None] - index) / rate_in  # seconds from each tap to the output instant
+    x = t / (ZERO_CROSSINGS / (2.0 * fc))
+    window = np.where(
+        np.abs(x) < 1.0, np.i0(KAISER_BETA * np.sqrt(np.clip(1.0 - x * x, 0.0, None))), 0.0
+    )
+    weight = np.sinc(2.0 * fc * t) * window
+    weight /= weight.sum(axis=1, keepdims=True)
+    return index, weight
+
+
+def resample(frames: FloatArray, rate_in: float, rate_out: float) -> FloatArray:
+    """Resample frames from ``rate_in`` to ``rate_out`` Hz.
+
+    Parameters
+    ----------
+    frames : (T, D) float array
+    rate_in, rate_out : float
+        Frame rates in Hz; any positive values.
+
+    Returns
+    -------
+    (T', D) float array
+        ``T' = floor((T - 1) * rate_out / rate_in) + 1`` frames; the input
+        itself when the rates are equal.
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    _check_rates(rate_in, rate_out)
+    if rate_in == rate_out or frames.shape[0] == 0:
+        return frames.copy()
+    n_in = frames.shape[0]
+    n_out = n_output_frames(n_in, rate_in, rate_out)
+    index, weight = output_weights(np.arange(n_out, dtype=np.int64), rate_in, rate_out)
+    rows = np.repeat(np.arange(n_out), index.shape[1])
+    # Summing duplicates of clamped indices is the edge-repeat padding.
+    matrix = sparse.csr_matrix(
+        (weight.ravel(), (rows, np.clip(index, 0, n_in - 1).ravel())), shape=(n_out, n_in)
+    )
+    out: FloatArray = np.asarray(matrix @ frames)
+    return out
+
+
+class StreamResampler:
+    """Frame-by-frame form of :func:`resample`.
+
+    Output frame ``n`` is emitted once the input frame ``half_width`` after
+    it has arrived, so the stream lags by ``half_width`` input frames;
+    :meth:`flush` emits the rest as the batch form would at the end.
+
+    Parameters
+    ----------
+    rate_in, rate_out : float
+        Frame rates in Hz.
+    n_channels : int
+        D, the width of each frame.
+    """
+
+    def __init__(self, rate_in: float, rate_out: float, n_channels: int) -> None:
+        _check_rates(rate_in, rate_out)
+        self.rate_in = float(rate_in)
+        self.rate_out = float(rate_out)
+        self.n_channels = int(n_channels)
+        self.identity_ = rate_in == rate_out
+        self.half_width_ = 0 if self.identity_ else kernel_half_width(rate_in, rate_out)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every frame seen."""
+        self._buffer = np.empty((0, self.n_channels))
+        self._first = 0  # input frame number of _buffer[0]
+        self._n_in = 0
+        self._next_out = 0
+
+    def _emit(self, last_input: int) -> FloatArray:
+        """Outputs whose taps are all at or before input frame ``last_input``."""
+        if self._n_in == 0:
+            return np.empty((0, self.n_channels))
+        stop = (
+            n_output_frames(last_input + 1, self.rate_in, self.rate_out) if last_input >= 0 else 0
+        )
+        n = np.arange(self._next_out, max(stop, self._next_out), dtype=np.int64)
+        if n.size == 0:
+            return np.empty((0, self.n_channels))
+        index, weight = output_weights(n, self.rate_in, self.rate_out)
+        local = np.clip(index, 0, self._n_in - 1) - self._first
+        out: FloatArray = np.einsum("nk,nkd->nd", weight, self._buffer[local])
+        self._next_out = int(n[-1]) + 1
+        # Keep only the frames that later outputs can still reach.
+        keep_from = (
+            int(np.floor(self._next_out * self.rate_in / self.rate_out + 1e-9)) - self.half_width_
+        )
+        drop = max(0, min(keep_from - self._first, self._buffer.shape[0] - 1))
+        if drop:
+            self._buffer = self._buffer[drop:]
+            self._first += drop
+        return out
+
+    def update(self, frames: FloatArray) -> FloatArray:
+        """Feed (K, D) input frames; return the (K', D) output frames now complete."""
+        frames = np.asarray(frames, dtype=np.float64).reshape(-1, self.n_channels)
+        if self.identity_:
+            return frames.copy()
+        self._buffer = (
+            np.concatenate([self._buffer, frames]) if self._buffer.size else frames.copy()
+        )
+        self._n_in += frames.shape[0]
+        return self._emit(self._n_in - 1 - self.half_width_)
+
+    def flush(self) -> FloatArray:
+        """Emit the remaining output frames, repeating the last input as the batch form does."""
+        if self.identity_:
+            return np.empty((0, self.n_channels))
+        return self._emit(self._n_in - 1)

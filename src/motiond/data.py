@@ -1,0 +1,62 @@
+"""Where motiond finds the shared motion-capture data.
+
+The data never ships with motiond; ``MOTIOND_DATA`` names the folder that
+holds ``cmu/`` (default: ``../shared/data`` relative to the working directory).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+DATA_ENV = "MOTIOND_DATA"
+
+
+def data_root() -> Path:
+    """The data folder: ``$MOTIOND_DATA`` or ``../shared/data``."""
+    return Path(os.environ.get(DATA_ENV, "../shared/data")).expanduser().resolve()
+
+
+@dataclass(frozen=True)
+class IndexRow:
+    """One row of a labels table (``file``, ``label`` and whatever else it has)."""
+
+    file: str
+    label: str
+    subject: str
+    frames: int | None
+    fields: dict[str, str]
+
+
+def read_index(path: str | Path) -> list[IndexRow]:
+    """Read a tab-separated labels table with at least ``file`` and ``label`` columns.
+
+    ``INDEX.tsv`` of the CMU sample is such a table; rows labelled
+    ``skeleton`` name ASF files. Extra columns are kept in ``fields``.
+    """
+    path = Path(path)
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh, delimiter="\t")
+        missing = {"file", "label"} - set(reader.fieldnames or ())
+        if missing:
+            from motiond.errors import ConfigError
+
+            raise ConfigError(
+                f"{path}: a labels table needs the columns 'file' and 'label'; "
+                f"missing {sorted(missing)} (has {reader.fieldnames})"
+            )
+        rows = []
+        for rec in reader:
+            frames = rec.get("frames", "")
+            rows.append(
+                IndexRow(
+                    file=rec["file"],
+                    label=rec["label"],
+                    subject=rec.get("subject", "") or "",
+                    frames=int(frames) if frames and frames.isdigit() else None,
+                    fields=dict(rec),
+                )
+            )
+    return rows

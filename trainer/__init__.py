@@ -1,0 +1,1 @@
+"""Offline side of motiond: motion-capture readers, latent spaces, ``describe``."""

@@ -1,0 +1,254 @@
+"""``motiond describe``: the paper's experiment on a handful of motion files.
+
+For each file: preprocess (the paper's 50 DOFs at 40 Hz, centred on the file's
+own mean), map it to a 3-D latent curve, and compute the curve's four moment
+invariants (the paper's Table II). Then divide each invariant by its maximum
+over the files and take Euclidean distances (Table III).
+
+The latent curve comes from the paper's PCA initialisation; the GPDM trainer
+replaces it with a per-file GPDM.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from motiond import __version__
+from motiond.models.distances import distance_matrix, max_normalize, nearest_other
+from motiond.models.invariants import curve_invariants
+from motiond.models.preprocess import Preprocessor
+from motiond.trainer.loader import load_motion
+from motiond.trainer.pca import PCALatent
+
+FloatArray = NDArray[np.float64]
+
+INVARIANT_NAMES = ("m0", "m1", "m2", "m3")
+JSON_VERSION = 1
+
+
+@dataclass(frozen=True)
+class MotionDescription:
+    """One file's latent curve and invariants.
+
+    Attributes
+    ----------
+    latent : (T, Q) float array
+        The latent curve at the preprocessed rate.
+    invariants : (4,) float array
+        m0, m1, m2, m3.
+    normalized : (4,) float array
+        m0, m1/m0^3, m2/m0^6, m3/m0^9 (scale-free).
+    """
+
+    name: str
+    source: str
+    label: str | None
+    n_frames: int
+    frame_rate: float
+    latent: FloatArray
+    invariants: FloatArray
+    normalized: FloatArray
+
+
+@dataclass(frozen=True)
+class Description:
+    """The invariants of several motions and their Table III distance matrix.
+
+    Attributes
+    ----------
+    distances : (N, N) float array
+        Euclidean distances of the invariants, each divided by its maximum
+        over the N motions.
+    nearest : (N,) int array
+        Each motion's nearest other motion.
+    """
+
+    motions: tuple[MotionDescription, ...]
+    distances: FloatArray
+    nearest: NDArray[np.intp]
+    rate: float
+    rule: str
+    latent_method: str
+
+    def same_class_nearest(self) -> list[bool] | None:
+        """Whether each motion's nearest other has its label (None without labels)."""
+        labels = [m.label for m in self.motions]
+        if any(label is None for label in labels):
+            return None
+        return [labels[i] == labels[j] for i, j in enumerate(self.nearest)]
+
+
+def read_labels(path: str | Path) -> dict[Path, str]:
+    """``{resolved file path: label}`` from a TSV with ``file`` and ``label`` columns."""
+    from motiond.data import read_index
+
+    path = Path(path)
+    return {(path.parent / row.file).resolve(): row.label for row in read_index(path)}
+
+
+def describe(
+    paths: Sequence[str | Path],
+    *,
+    labels: Mapping[Path, str] | None = None,
+    target_rate: float = 40.0,
+    rule: str = "exact",
+    n_components: int = 3,
+    skeleton: str | Path | None = None,
+    frame_rate: float | None = None,
+) -> Description:
+    """Latent curves, invariants and distances of motion files.
+
+    Parameters
+    ----------
+    paths : sequence of N paths
+        Motion files of any supported type (see ``motiond.trainer.loader``).
+    labels : mapping path -> label, optional
+        Class labels by resolved path, shown and used to check the paper's
+        claim that each motion's nearest other is of its own class.
+    target_rate : float
+        Frame rate of the preprocessed poses (the paper: 40 Hz).
+    rule : str
+        Discrete moment rule (see ``motiond.models.invariants``).
+    n_components : int
+        Latent dimensions (the invariants need 3).
+    skeleton, frame_rate :
+        Passed to the loader (an ASF for AMC files; a rate for CSV/NPY).
+    """
+    described = []
+    names = _short_names([Path(p) for p in paths])
+    for path, name in zip(paths, names, strict=True):
+        motion = load_motion(path, skeleton=skeleton, frame_rate=frame_rate)
+        # As in the paper, each motion is centred on its own mean (its own model).
+        poses = Preprocessor(target_rate=target_rate).fit_transform(motion)[0]
+        latent = PCALatent(n_components).fit_transform(poses)
+        inv = curve_invariants(latent, rule=rule)
+        norm = curve_invariants(latent, rule=rule, normalize=True)
+        label = None if labels is None else labels.get(Path(path).resolve())
+        described.append(
+            MotionDescription(
+                name=name,
+                source=str(path),
+                label=label,
+                n_frames=motion.n_frames,
+                frame_rate=motion.frame_rate,
+                latent=latent,
+                invariants=inv,
+                normalized=norm,
+            )
+        )
+    features = max_normalize(np.stack([m.invariants for m in described]))
+    dist = distance_matrix(features)
+    return Description(
+        motions=tuple(described),
+        distances=dist,
+        nearest=nearest_other(dist) if len(described) > 1 else np.zeros(len(described), np.intp),
+        rate=target_rate,
+        rule=rule,
+        latent_method=f"pca{n_components}",
+    )
+
+
+def _short_names(paths: Sequence[Path]) -> list[str]:
+    """File stems, or longer path tails where stems collide."""
+    names = [p.stem for p in paths]
+    if len(set(names)) == len(names):
+        return names
+    return [str(p) for p in paths]
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    widths = [max(len(str(c)) for c in col) for col in zip(header, *rows, strict=True)]
+    fmt = [f"{{:<{w}}}" if i == 0 else f"{{:>{w}}}" for i, w in enumerate(widths)]
+    lines = ["  ".join(f.format(c) for f, c in zip(fmt, header, strict=True)).rstrip()]
+    lines += [
+        "  ".join(f.format(c) for f, c in zip(fmt, row, strict=True)).rstrip() for row in rows
+    ]
+    return lines
+
+
+def _num(x: float) -> str:
+    return f"{x:.4g}" if abs(x) < 1e-3 or abs(x) >= 1e6 else f"{x:.3f}"
+
+
+def format_description(desc: Description) -> str:
+    """Aligned text tables: invariants (Table II layout) and distances (Table III layout)."""
+    with_labels = any(m.label is not None for m in desc.motions)
+    out = [
+        f"{len(desc.motions)} motions; latent: {desc.latent_method}; {desc.rate:g} Hz; "
+        f"moment rule: {desc.rule}",
+        "",
+        "Curve moment invariants",
+    ]
+    header = ["motion"] + (["label"] if with_labels else []) + ["frames", "latent T"]
+    header += [*list(INVARIANT_NAMES), "m1/m0^3", "m2/m0^6", "m3/m0^9"]
+    rows = []
+    for m in desc.motions:
+        row = [m.name] + ([m.label or "-"] if with_labels else [])
+        row += [str(m.n_frames), str(m.latent.shape[0])]
+        row += [_num(v) for v in m.invariants] + [_num(v) for v in m.normalized[1:]]
+        rows.append(row)
+    out += _table(header, rows)
+    out += ["", "Distances (each invariant divided by its maximum over the motions)"]
+    names = [m.name for m in desc.motions]
+    out += _table(
+        ["", *names],
+        [[n] + [f"{d:.2f}" for d in row] for n, row in zip(names, desc.distances, strict=True)],
+    )
+    if len(names) > 1:
+        out += ["", "Nearest other motion"]
+        same = desc.same_class_nearest()
+        for i, j in enumerate(desc.nearest):
+            mark = "" if same is None else ("  same class" if same[i] else "  OTHER class")
+            out.append(f"  {names[i]} -> {names[j]} ({desc.distances[i, j]:.2f}){mark}")
+        if same is not None:
+            out.append(f"  nearest other is of its own class for {sum(same)}/{len(same)} motions")
+    return "\n".join(out)
+
+
+def description_to_json(desc: Description) -> dict[str, Any]:
+    """The stable JSON form of ``motiond describe --json`` (see docs/cli.md)."""
+    same = desc.same_class_nearest()
+    return {
+        "format": "motiond.describe",
+        "version": JSON_VERSION,
+        "motiond_version": __version__,
+        "latent": desc.latent_method,
+        "rate": desc.rate,
+        "rule": desc.rule,
+        "motions": [
+            {
+                "name": m.name,
+                "source": m.source,
+                "label": m.label,
+                "frames": m.n_frames,
+                "frame_rate": m.frame_rate,
+                "latent_frames": int(m.latent.shape[0]),
+                "invariants": dict(zip(INVARIANT_NAMES, map(float, m.invariants), strict=True)),
+                "normalized": dict(
+                    zip(
+                        ("m0", "m1/m0^3", "m2/m0^6", "m3/m0^9"),
+                        map(float, m.normalized),
+                        strict=True,
+                    )
+                ),
+                "nearest": desc.motions[int(desc.nearest[i])].name
+                if len(desc.motions) > 1
+                else None,
+                "nearest_same_class": None if same is None else same[i],
+            }
+            for i, m in enumerate(desc.motions)
+        ],
+        "distances": [[float(d) for d in row] for row in desc.distances],
+    }
+
+
+def dump_json(desc: Description) -> str:
+    """:func:`description_to_json` as indented JSON text."""
+    return json.dumps(description_to_json(desc), indent=2)
