@@ -21,8 +21,9 @@ def trial_paths(cmu_dir):
 
 
 def test_describe_prints_tables(trial_paths, capsys) -> None:
-    assert main(["describe", *trial_paths[:3]]) == 0
+    assert main(["describe", "--latent", "pca", *trial_paths[:3]]) == 0
     out = capsys.readouterr().out
+    assert "latent: pca3" in out
     assert "Curve moment invariants" in out
     assert "Distances" in out
     for name in ("35_01", "16_15", "02_01"):
@@ -30,7 +31,8 @@ def test_describe_prints_tables(trial_paths, capsys) -> None:
 
 
 def test_describe_json_is_consistent(trial_paths, cmu_dir, capsys) -> None:
-    assert main(["describe", "--json", "--labels", str(cmu_dir / "INDEX.tsv"), *trial_paths]) == 0
+    labels = str(cmu_dir / "INDEX.tsv")
+    assert main(["describe", "--latent", "pca", "--json", "--labels", labels, *trial_paths]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["format"] == "motiond.describe"
     assert report["version"] == 1
@@ -53,10 +55,26 @@ def test_describe_json_is_consistent(trial_paths, cmu_dir, capsys) -> None:
 
 
 def test_describe_plots(trial_paths, tmp_path) -> None:
-    assert main(["describe", "--plot", str(tmp_path), *trial_paths[:2]]) == 0
+    assert main(["describe", "--latent", "pca", "--plot", str(tmp_path), *trial_paths[:2]]) == 0
     for name in ("latent_curves.png", "distances.png"):
         png = tmp_path / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_describe_fits_a_gpdm_per_file_in_parallel(trial_paths, capsys) -> None:
+    args = ["describe", "--json", "--rounds", "5", "--jobs", "2", *trial_paths[:2]]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["latent"] == "gpdm3"
+    serial = ["describe", "--json", "--rounds", "5", *trial_paths[:2]]
+    assert main(serial) == 0
+    again = json.loads(capsys.readouterr().out)
+    # Fits are deterministic: processes change nothing but BLAS rounding (worker
+    # processes run one BLAS thread, which sums in another order).
+    for a, b in zip(again["motions"], report["motions"], strict=True):
+        assert a["name"] == b["name"]
+        for key in ("m0", "m1", "m2", "m3"):
+            assert a["invariants"][key] == pytest.approx(b["invariants"][key], rel=1e-8)
 
 
 def test_errors_exit_2_with_a_message(tmp_path, capsys) -> None:

@@ -5,8 +5,9 @@ own mean), map it to a 3-D latent curve, and compute the curve's four moment
 invariants (the paper's Table II). Then divide each invariant by its maximum
 over the files and take Euclidean distances (Table III).
 
-The latent curve comes from the paper's PCA initialisation; the GPDM trainer
-replaces it with a per-file GPDM.
+The latent curve of each file is a GPDM fitted on that file alone (3-D latent,
+Linear+RBF dynamics, 100 rounds, as the paper), or the paper's PCA
+initialisation for a quick look.
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond import __version__
+from motiond.errors import ConfigError
 from motiond.models.distances import distance_matrix, max_normalize, nearest_other
 from motiond.models.invariants import curve_invariants
 from motiond.models.preprocess import Preprocessor
 from motiond.trainer.loader import load_motion
+from motiond.trainer.parallel import run_parallel
 from motiond.trainer.pca import PCALatent
 
 FloatArray = NDArray[np.float64]
@@ -93,15 +96,99 @@ def read_labels(path: str | Path) -> dict[Path, str]:
     return {(path.parent / row.file).resolve(): row.label for row in read_index(path)}
 
 
+@dataclass(frozen=True)
+class LatentSettings:
+    """How each file's latent curve is made.
+
+    Attributes
+    ----------
+    method : {"gpdm", "pca"}
+        "gpdm": a GPDM fitted on the file alone (the paper); "pca": the
+        paper's PCA initialisation only (fast, no dynamics).
+    n_latent : int
+        Q (the invariants need 3).
+    dynamics_order : {1, 2}
+        GPDM dynamics: 1 is the paper's first-order Markov model.
+    n_rounds : int
+        GPDM outer rounds (the paper: 100).
+    balanced : bool
+        Balanced GPDM (dynamics term times D/Q).
+    """
+
+    method: str = "gpdm"
+    n_latent: int = 3
+    dynamics_order: int = 1
+    n_rounds: int = 100
+    balanced: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in ("gpdm", "pca"):
+            raise ConfigError(f"latent method must be 'gpdm' or 'pca', got {self.method!r}")
+        if self.dynamics_order not in (1, 2):
+            raise ConfigError(f"dynamics order must be 1 or 2, got {self.dynamics_order!r}")
+
+    def label(self) -> str:
+        """Short name for reports: ``gpdm3`` or ``pca3``."""
+        return f"{self.method}{self.n_latent}"
+
+
+@dataclass(frozen=True)
+class _Job:
+    path: str
+    name: str
+    label: str | None
+    target_rate: float
+    rule: str
+    latent: LatentSettings
+    skeleton: str | None
+    frame_rate: float | None
+
+
+def _latent_curve(poses: FloatArray, settings: LatentSettings) -> FloatArray:
+    if settings.method == "pca":
+        return PCALatent(settings.n_latent).fit_transform(poses)
+    from motiond.trainer.gpdm import GPDM
+
+    model = GPDM(
+        n_latent=settings.n_latent,
+        dynamics_order=settings.dynamics_order,
+        n_rounds=settings.n_rounds,
+        balanced=settings.balanced,
+        log_every=0,
+    )
+    latent: FloatArray = model.fit(poses).X_
+    return latent
+
+
+def _describe_file(job: _Job) -> MotionDescription:
+    """One file's description; module-level so that worker processes can run it."""
+    motion = load_motion(job.path, skeleton=job.skeleton, frame_rate=job.frame_rate)
+    # As in the paper, each motion is centred on its own mean (its own model).
+    poses = Preprocessor(target_rate=job.target_rate).fit_transform(motion)[0]
+    latent = _latent_curve(poses, job.latent)
+    return MotionDescription(
+        name=job.name,
+        source=job.path,
+        label=job.label,
+        n_frames=motion.n_frames,
+        frame_rate=motion.frame_rate,
+        latent=latent,
+        invariants=curve_invariants(latent, rule=job.rule),
+        normalized=curve_invariants(latent, rule=job.rule, normalize=True),
+    )
+
+
 def describe(
     paths: Sequence[str | Path],
     *,
     labels: Mapping[Path, str] | None = None,
     target_rate: float = 40.0,
     rule: str = "exact",
-    n_components: int = 3,
+    latent: LatentSettings | None = None,
     skeleton: str | Path | None = None,
     frame_rate: float | None = None,
+    n_jobs: int = 1,
+    scheduler: str | None = None,
 ) -> Description:
     """Latent curves, invariants and distances of motion files.
 
@@ -116,33 +203,30 @@ def describe(
         Frame rate of the preprocessed poses (the paper: 40 Hz).
     rule : str
         Discrete moment rule (see ``motiond.models.invariants``).
-    n_components : int
-        Latent dimensions (the invariants need 3).
+    latent : LatentSettings, optional
+        How latent curves are made (default: a per-file GPDM as the paper).
     skeleton, frame_rate :
         Passed to the loader (an ASF for AMC files; a rate for CSV/NPY).
+    n_jobs, scheduler :
+        Fit the files in parallel: local processes, or a Dask scheduler
+        address (see :func:`motiond.trainer.parallel.run_parallel`).
     """
-    described = []
+    settings = latent or LatentSettings()
     names = _short_names([Path(p) for p in paths])
-    for path, name in zip(paths, names, strict=True):
-        motion = load_motion(path, skeleton=skeleton, frame_rate=frame_rate)
-        # As in the paper, each motion is centred on its own mean (its own model).
-        poses = Preprocessor(target_rate=target_rate).fit_transform(motion)[0]
-        latent = PCALatent(n_components).fit_transform(poses)
-        inv = curve_invariants(latent, rule=rule)
-        norm = curve_invariants(latent, rule=rule, normalize=True)
-        label = None if labels is None else labels.get(Path(path).resolve())
-        described.append(
-            MotionDescription(
-                name=name,
-                source=str(path),
-                label=label,
-                n_frames=motion.n_frames,
-                frame_rate=motion.frame_rate,
-                latent=latent,
-                invariants=inv,
-                normalized=norm,
-            )
+    jobs = [
+        _Job(
+            path=str(path),
+            name=name,
+            label=None if labels is None else labels.get(Path(path).resolve()),
+            target_rate=target_rate,
+            rule=rule,
+            latent=settings,
+            skeleton=None if skeleton is None else str(skeleton),
+            frame_rate=frame_rate,
         )
+        for path, name in zip(paths, names, strict=True)
+    ]
+    described = run_parallel(_describe_file, jobs, n_jobs=n_jobs, scheduler=scheduler)
     features = max_normalize(np.stack([m.invariants for m in described]))
     dist = distance_matrix(features)
     return Description(
@@ -151,7 +235,7 @@ def describe(
         nearest=nearest_other(dist) if len(described) > 1 else np.zeros(len(described), np.intp),
         rate=target_rate,
         rule=rule,
-        latent_method=f"pca{n_components}",
+        latent_method=settings.label(),
     )
 
 

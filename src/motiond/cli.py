@@ -11,16 +11,31 @@ from motiond.errors import MotiondError
 
 
 def _cmd_describe(args: argparse.Namespace) -> int:
-    from motiond.trainer.describe import describe, dump_json, format_description, read_labels
+    from motiond.trainer.describe import (
+        LatentSettings,
+        describe,
+        dump_json,
+        format_description,
+        read_labels,
+    )
 
     labels = read_labels(args.labels) if args.labels else None
+    latent = LatentSettings(
+        method=args.latent,
+        dynamics_order=args.dynamics_order,
+        n_rounds=args.rounds,
+        balanced=args.balanced,
+    )
     desc = describe(
         args.files,
         labels=labels,
         target_rate=args.rate,
         rule=args.rule,
+        latent=latent,
         skeleton=args.skeleton,
         frame_rate=args.frame_rate,
+        n_jobs=args.jobs,
+        scheduler=args.scheduler,
     )
     print(dump_json(desc) if args.json else format_description(desc))
     if args.plot:
@@ -56,6 +71,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="DIR", help="write latent_curves.png and distances.png here")
     p.add_argument(
         "--labels", metavar="TSV", help="labels table (columns file, label) to mark classes"
+    )
+    p.add_argument(
+        "--latent",
+        choices=("gpdm", "pca"),
+        default="gpdm",
+        help="latent curve: a per-file GPDM (the paper) or its PCA initialisation (gpdm)",
+    )
+    p.add_argument(
+        "--dynamics-order", type=int, choices=(1, 2), default=1, help="GPDM dynamics order (1)"
+    )
+    p.add_argument("--rounds", type=int, default=100, help="GPDM optimisation rounds (100)")
+    p.add_argument("--balanced", action="store_true", help="balanced GPDM (dynamics x D/Q)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel fits (processes; -1: all cores)")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="run the fits on a Dask scheduler (tcp://host:port)"
     )
     p.add_argument("--rate", type=float, default=40.0, help="preprocessed frame rate in Hz (40)")
     p.add_argument("--rule", choices=RULES, default="exact", help="discrete moment rule (exact)")

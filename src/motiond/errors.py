@@ -41,6 +41,10 @@ class NotFittedError(MotiondError, RuntimeError):
     """A fitted-state attribute was used before ``fit`` was called."""
 
 
+class KernelMatrixError(MotiondError, ArithmeticError):
+    """A kernel matrix stayed non positive definite even with jitter on its diagonal."""
+
+
 class BundleError(MotiondError):
     """A model bundle is missing, corrupt, or of an unsupported format version."""
 

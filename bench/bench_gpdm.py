@@ -1,0 +1,177 @@
+"""Benchmark: our GPDM against the reference MATLAB GPDM code (GNU Octave) on CMU 35_01.
+
+The setting is the reference's measured run (``/work/shared/notes/reference-facts.md``):
+CMU 35_01, every 4th frame (N = 90), the 50 DOFs left after dropping the
+hand/finger/thumb/toe channels, root translations as forward frame
+differences after downsampling, mean subtracted, Q = 3, second-order
+dynamics with difference outputs, Linear+RBF dynamics kernel, 100 rounds x
+10 SCG iterations. The reference: about 22 s wall, objective about -1423.4.
+
+Run from the repository root::
+
+    .venv/bin/python bench/bench_gpdm.py            # 5 fits per mode
+    .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference
+    .venv/bin/python bench/bench_gpdm.py --repeat 1 --spread 10   # rounding sensitivity
+
+BLAS is pinned to one thread (threadpoolctl when installed, else the
+OMP/OpenBLAS environment variables, set before numpy is imported).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from motiond.data import data_root  # noqa: E402
+from motiond.trainer.gpdm import (  # noqa: E402
+    GPDM,
+    GPDMProblem,
+    neg_log_posterior,
+    objective_terms,
+    reference_poses,
+)
+from motiond.trainer.loader import load_motion  # noqa: E402
+
+REFERENCE_SECONDS = 22.0
+REFERENCE_OBJECTIVE = -1423.4
+REFERENCE_EVALS = "1,100 objective + ~2,100 gradient evaluations"
+
+MODES = {
+    "reference": {"warm_start": False},
+    "warm": {"warm_start": True},
+}
+
+
+def _blas_one_thread() -> contextlib.AbstractContextManager[object]:
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")  # type: ignore[no-any-return]
+
+
+def load_setting(path: Path) -> np.ndarray:
+    """The reference's (90, 50) pose matrix of 35_01 (not yet centred)."""
+    motion = load_motion(path)
+    return reference_poses(motion.frames, motion.channels, step=4)
+
+
+class _PerturbedInit(GPDM):
+    """GPDM whose PCA start is multiplied by ``1 + eps * N(0, 1)`` (rounding-sized)."""
+
+    def __init__(self, eps: float, seed: int) -> None:
+        super().__init__()
+        self.eps, self.perturb_seed = eps, seed
+
+    def _initial_latents(self, yc: np.ndarray) -> np.ndarray:
+        x = super()._initial_latents(yc)
+        rng = np.random.default_rng(self.perturb_seed)
+        return x * (1.0 + self.eps * rng.standard_normal(x.shape))
+
+
+def eval_cost(params: np.ndarray, problem: GPDMProblem, batches: int = 10, per: int = 200) -> float:
+    """Seconds per objective+gradient call (minimum over batches)."""
+    best = float("inf")
+    for _ in range(batches):
+        t0 = time.perf_counter()
+        for _ in range(per):
+            neg_log_posterior(params, problem)
+        best = min(best, (time.perf_counter() - t0) / per)
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=int, default=5, help="fits per mode (default 5)")
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        choices=sorted(MODES),
+        default=["reference", "warm"],
+        help="reference: SCG restarted every round (as the reference); warm: warm_start=True",
+    )
+    parser.add_argument(
+        "--spread",
+        type=int,
+        default=0,
+        help="also run this many reference-mode fits from starts perturbed by 1e-12 (relative)",
+    )
+    parser.add_argument(
+        "--amc", type=Path, default=None, help="default $MOTIOND_DATA/cmu/35/35_01.amc"
+    )
+    args = parser.parse_args(argv)
+
+    path = args.amc or data_root() / "cmu" / "35" / "35_01.amc"
+    if not path.is_file():
+        print(f"missing {path}: set MOTIOND_DATA to the folder holding cmu/", file=sys.stderr)
+        return 2
+    y = load_setting(path)
+    print(f"data: {path}  N = {y.shape[0]}, D = {y.shape[1]}, Q = 3, second order, 100 x 10 SCG")
+    print(
+        f"reference (Octave, this machine): ~{REFERENCE_SECONDS:.0f} s, objective "
+        f"{REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}"
+    )
+    with _blas_one_thread():
+        for mode in args.modes:
+            walls: list[float] = []
+            model = None
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                model = GPDM(
+                    n_latent=3, dynamics_order=2, n_rounds=100, iters_per_round=10, **MODES[mode]
+                ).fit(y)  # type: ignore[arg-type]
+                walls.append(time.perf_counter() - t0)
+            assert model is not None
+            med = statistics.median(walls)
+            terms = objective_terms(model.params_, model.problem_)
+            print(f"\n[{mode}] warm_start={MODES[mode]['warm_start']}")
+            print("  wall s per fit: " + ", ".join(f"{w:.3f}" for w in walls))
+            print(
+                f"  min {min(walls):.3f} s, median {med:.3f} s -> "
+                f"{REFERENCE_SECONDS / med:.1f}x faster than the reference (median)"
+            )
+            print(
+                f"  objective {model.objective_:.4f} (reference {REFERENCE_OBJECTIVE}; "
+                f"difference {model.objective_ - REFERENCE_OBJECTIVE:+.4f})"
+            )
+            print(
+                f"  reconstruction {terms['reconstruction']:.4f}, "
+                f"dynamics {terms['dynamics']:.4f}, prior {terms['prior']:.4f}"
+            )
+            print(
+                f"  rounds {model.n_rounds_}, SCG iterations {model.n_iter_}, "
+                f"objective+gradient evaluations {model.n_fev_}"
+            )
+            print(f"  beta {np.array2string(model.beta_, precision=4)}")
+            print(f"  alpha {np.array2string(model.alpha_, precision=4)}")
+        if args.spread:
+            finals = [_PerturbedInit(1e-12, seed).fit(y).objective_ for seed in range(args.spread)]
+            print(
+                f"\n[spread] {args.spread} reference-mode fits from starts perturbed by 1e-12: "
+                f"objective min {min(finals):.4f}, median {statistics.median(finals):.4f}, "
+                f"max {max(finals):.4f}; at or below {REFERENCE_OBJECTIVE}: "
+                f"{sum(f <= REFERENCE_OBJECTIVE for f in finals)}/{len(finals)}"
+            )
+        # Per-evaluation cost at the start and at the end of a fit.
+        start = GPDM(n_rounds=0).fit(y)
+        end = GPDM().fit(y)
+        for label, m in (("initial", start), ("fitted", end)):
+            cost = eval_cost(m.params_, m.problem_)
+            print(f"\nobjective+gradient, {label} point: {cost * 1e6:.0f} us per evaluation")
+        print("(reference: objective ~2.1 ms, gradient ~5.9 ms, minima)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
