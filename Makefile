@@ -36,8 +36,10 @@ typecheck: $(BIN)/motiond
 	ln -s $(CURDIR)/daemon build/typecheck/motiond/daemon
 	cd build/typecheck && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p motiond
 
+# One BLAS thread: the matrices are small, tests run fits in parallel processes,
+# and serial and parallel fits then sum in the same order.
 unit: $(BIN)/motiond
-	$(BIN)/pytest
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/pytest
 
 # The built wheel must work on its own: install it into a fresh venv and run it.
 wheel-check: $(BIN)/motiond

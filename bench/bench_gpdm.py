@@ -32,6 +32,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from motiond.data import data_root  # noqa: E402
 from motiond.trainer.gpdm import (  # noqa: E402
@@ -47,18 +48,16 @@ REFERENCE_SECONDS = 22.0
 REFERENCE_OBJECTIVE = -1423.4
 REFERENCE_EVALS = "1,100 objective + ~2,100 gradient evaluations"
 
+# The reference fits X freely: no back-constraint (motiond's default) in either mode.
 MODES = {
-    "reference": {"warm_start": False},
-    "warm": {"warm_start": True},
+    "reference": {"warm_start": False, "back_constraint": False},
+    "warm": {"warm_start": True, "back_constraint": False},
 }
 
 
 def _blas_one_thread() -> contextlib.AbstractContextManager[object]:
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")  # type: ignore[no-any-return]
+    limits: contextlib.AbstractContextManager[object] = threadpool_limits(limits=1, user_api="blas")
+    return limits
 
 
 def load_setting(path: Path) -> np.ndarray:
@@ -71,7 +70,7 @@ class _PerturbedInit(GPDM):
     """GPDM whose PCA start is multiplied by ``1 + eps * N(0, 1)`` (rounding-sized)."""
 
     def __init__(self, eps: float, seed: int) -> None:
-        super().__init__()
+        super().__init__(back_constraint=False)
         self.eps, self.perturb_seed = eps, seed
 
     def _initial_latents(self, yc: np.ndarray) -> np.ndarray:
@@ -164,8 +163,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{sum(f <= REFERENCE_OBJECTIVE for f in finals)}/{len(finals)}"
             )
         # Per-evaluation cost at the start and at the end of a fit.
-        start = GPDM(n_rounds=0).fit(y)
-        end = GPDM().fit(y)
+        start = GPDM(n_rounds=0, back_constraint=False).fit(y)
+        end = GPDM(back_constraint=False).fit(y)
         for label, m in (("initial", start), ("fitted", end)):
             cost = eval_cost(m.params_, m.problem_)
             print(f"\nobjective+gradient, {label} point: {cost * 1e6:.0f} us per evaluation")

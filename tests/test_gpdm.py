@@ -350,7 +350,7 @@ def test_fit_starts_from_the_pca_latents() -> None:
     from motiond.trainer.pca import PCALatent
 
     y = _smooth_motion()
-    model = GPDM(n_rounds=0).fit(y)
+    model = GPDM(n_rounds=0, back_constraint=False).fit(y)
     assert np.allclose(model.X_, PCALatent(3).fit_transform(y - y.mean(axis=0)))
     assert model.n_rounds_ == 0
 
@@ -413,7 +413,7 @@ def test_back_constrained_fit_projects_training_poses_exactly() -> None:
 
 def test_free_gpdm_projection_is_a_kernel_regression_onto_the_latents() -> None:
     y = _smooth_motion(seed=13)
-    model = GPDM(n_rounds=8, bc_ridge=1e-6).fit(y)
+    model = GPDM(n_rounds=8, back_constraint=False, bc_ridge=1e-6).fit(y)
     err = np.abs(model.project(y) - model.X_).max() / np.abs(model.X_).max()
     assert err < 0.05
     # New poses between training frames land between their latents.
@@ -522,7 +522,10 @@ def test_cmu_35_01_reference_setting(cmu_dir: Path) -> None:
     motion = load_motion(cmu_dir / "35" / "35_01.amc")
     y = reference_poses(motion.frames, motion.channels, step=4)
     assert y.shape == (90, 50)
-    model = GPDM(n_latent=3, dynamics_order=2, n_rounds=100, iters_per_round=10).fit(y)
+    # The reference fits X freely (no back-constraint).
+    model = GPDM(
+        n_latent=3, dynamics_order=2, n_rounds=100, iters_per_round=10, back_constraint=False
+    ).fit(y)
     # The reference (Wang's code under Octave) reaches about -1423.4 here; ours lands
     # within about +-1 of it (the trajectory is sensitive to rounding). Generous guard:
     assert -1500.0 < model.objective_ < -1400.0

@@ -154,6 +154,8 @@ def _latent_curve(poses: FloatArray, settings: LatentSettings) -> FloatArray:
         dynamics_order=settings.dynamics_order,
         n_rounds=settings.n_rounds,
         balanced=settings.balanced,
+        # The paper's free GPDM: describe needs the fitted curve, not a projection.
+        back_constraint=False,
         log_every=0,
     )
     latent: FloatArray = model.fit(poses).X_

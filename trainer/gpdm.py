@@ -54,7 +54,8 @@ Hyperparameter order and initial values
   which would put 0.9 on the RBF variance; we follow the code, which made
   the measured reference run.)
 
-The optimiser works on ``[X.ravel(), ln beta, ln alpha]``; hyperparameters
+The optimiser works on ``[X.ravel(), ln beta, ln alpha]`` (on A instead of X under
+the back-constraint, the default: see below); hyperparameters
 are clipped to ``[1e-6, 1e6]`` (the reference's ``thetaConstrain`` range)
 inside the objective, with zero gradient for a clipped component, and the
 parameter vector is projected into that box after each round.
@@ -69,12 +70,66 @@ increase E, so the per-round objective never increases.
 
 Projection of new poses
 -----------------------
-``GPDM(back_constraint=True)`` fits the kernel back-constrained GPDM
-(Lawrence & Quinonero-Candela 2006): ``X = K_bc A`` with an RBF kernel on the
-centred training poses, optimised over A (:func:`back_constrained_objective`,
-gradient by the chain rule), so :meth:`GPDM.project` maps a new pose exactly
-as the training latents were made. For a freely fitted GPDM, :meth:`GPDM.project`
-is kernel regression onto the fitted latents, ``A = (K_bc + ridge I)^-1 X``.
+The daemon maps every incoming pose y* to ``x* = k(y* - mean, Y_c) A``: one
+row of the pose kernel (:func:`pose_kernel`, an RBF on the centred poses)
+against the M = N centred training poses ``Y_c``, times an (M, Q) matrix.
+Two ways to get A:
+
+* ``GPDM(back_constraint=True)``, **the default** (:data:`DEFAULT_BACK_CONSTRAINT`):
+  the kernel back-constrained GPDM (Lawrence & Quinonero-Candela 2006),
+  ``X = K_bc A`` optimised over A (:func:`back_constrained_objective`,
+  gradient by the chain rule; A starts at ``(K_bc + bc_ridge I)^-1 X_pca``).
+  :meth:`GPDM.project` is then the very map that made ``X_``.
+* ``GPDM(back_constraint=False)``: the free GPDM of the paper and the
+  reference code, projected by kernel regression onto its fitted latents,
+  ``A = (K_bc + bc_ridge I)^-1 X`` (:func:`kernel_regression_weights`).
+
+Either can be followed by :meth:`GPDM.refine`: a few Levenberg-Marquardt
+steps per frame on the reconstruction cost ``1/2 |W (y* - f(x*))|^2`` (the
+GP mean f, the per-channel scales W; the likelihood at fixed variance: with
+the predictive variance, the minimum for a poorly explained pose lies far
+from the training latents, where the reconstruction is the mean pose).
+
+The pose kernel's inverse width is the median heuristic,
+``1 / median |y_i - y_j|^2`` over the centred training poses
+(:func:`median_inverse_width`); ``bc_ridge = 1e-3`` (relative to the kernel's
+unit diagonal).
+
+Measured (``bench/bench_projection.py``: CMU walk, run, golf, kick and jump,
+one subject each, fit on one trial (two for run), 10 held-back trials of the
+same class and subject and 5 held-back mid-trial stretches; 40 Hz features,
+Q = 3, default settings, 100 rounds; errors of ``reconstruct(project(y))``
+over the 45 angle channels; mean over the 10 held-back trials):
+
+===============  =========  ========  =========  ==========
+projection       RMSE deg   MSE/var   roughness  jump ratio
+===============  =========  ========  =========  ==========
+mean pose        11.4       1.30      -          -
+nearest pose     4.8        0.32      -          -
+bc (default)     5.3        0.45      0.009      5
+kr               6.1        0.57      0.059      8
+bc + refine      4.3        0.29      0.045      17
+kr + refine      4.6        0.32      0.150      17
+===============  =========  ========  =========  ==========
+
+(MSE/var: over the training poses' variance; roughness: mean squared second
+difference of the projected curve over its variance; jump ratio: largest
+latent step over the median step.) bc reconstructs better than kr on 9 of
+the 10 held-back trials and 4 of the 5 stretches (jump is the exception; the
+stretches' mean MSE/var is 0.69 for both, their median 0.14 vs 0.33),
+gives 6x smoother curves, and reproduces the training latents exactly
+(``max |project(Y) - X_| / max |X_|`` below 1e-14, against 0.04-0.21 for
+kr), which is what keeps the daemon's curves and the trained ones the same.
+Cost in numpy with one thread, 166 centres: about 16 us for one frame, 1.4 us
+per frame in batches of 40, the same for both (900 centres: 5 us per frame;
+refine, 5 steps: about 400 and 40 us).
+Sensitivity (MSE/var of held-back trials): bc with 0.25x, 1x, 4x the median
+width 0.46, 0.45, 0.63; bc_ridge 1e-6 to 1e-1 (it only sets the start)
+0.42-0.45; kr depends on the ridge (1e-6: 0.99, near-interpolation
+overfits; 1e-1: 0.48 with 37 % training-latent error). Refinement lowers the
+held-back MSE by about a third (RMSE by a sixth) but makes the curves 5x
+rougher with 3x larger jumps, and it is iterative, so it is an option, not
+part of :meth:`GPDM.project`.
 """
 
 from __future__ import annotations
@@ -101,12 +156,15 @@ IntArray = NDArray[np.intp]
 __all__ = [
     "ALPHA_INIT",
     "BETA_INIT",
+    "DEFAULT_BACK_CONSTRAINT",
     "GPDM",
+    "REFINE_STEPS",
     "GPDMProblem",
     "RoundInfo",
     "ScgResult",
     "back_constrained_objective",
     "dynamics_io",
+    "kernel_regression_weights",
     "median_inverse_width",
     "neg_log_posterior",
     "objective_terms",
@@ -132,6 +190,16 @@ LOG_MIN = math.log(HYPER_MIN)
 LOG_MAX = math.log(HYPER_MAX)
 N_BETA = 3
 N_ALPHA = 4
+#: Default of ``GPDM(back_constraint=...)``, which decides how new poses are projected.
+#: True (the kernel back-constrained GPDM) measured better than kernel regression onto
+#: a freely fitted GPDM on held-back CMU trials (MSE/var 0.45 vs 0.57, 6x smoother
+#: curves, training latents reproduced exactly); figures in the module docstring.
+DEFAULT_BACK_CONSTRAINT = True
+#: Levenberg-Marquardt steps of :meth:`GPDM.refine` (most of the gain comes in 3-5).
+REFINE_STEPS = 5
+#: Initial Marquardt damping of :meth:`GPDM.refine`, relative to the mean curvature;
+#: divided by 3 after an accepted step and multiplied by 10 after a rejected one.
+_REFINE_DAMPING = 1e-2
 _LOG_2PI = math.log(2.0 * math.pi)
 
 _potrf = lapack.dpotrf
@@ -667,6 +735,43 @@ def pose_kernel(a: ArrayLike, b: ArrayLike | None, inverse_width: float) -> Floa
     return k
 
 
+def kernel_regression_weights(
+    centres: ArrayLike, latents: ArrayLike, inverse_width: float, ridge: float
+) -> FloatArray:
+    """Weights A of the kernel regression ``x* = k(y*, centres) A`` onto given latents.
+
+    ``A = (K + ridge I)^-1 X`` with ``K`` the pose kernel (:func:`pose_kernel`)
+    between the centres: the projection of a freely fitted GPDM. The pose
+    kernel has a unit diagonal, so ``ridge`` is relative to it; as ridge -> 0
+    the map interpolates (``K A -> X``) as far as K's conditioning allows.
+
+    Parameters
+    ----------
+    centres : (M, D) float array
+        Centred training poses.
+    latents : (M, Q) float array
+        Their latent points.
+    inverse_width : float
+        Of the pose kernel.
+    ridge : float
+        Non-negative; added to K's diagonal (more jitter only if K + ridge I
+        does not factor).
+
+    Returns
+    -------
+    (M, Q) float array
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    x = np.asarray(latents, dtype=np.float64)
+    if c.ndim != 2 or x.ndim != 2 or x.shape[0] != c.shape[0]:
+        raise SpecError(
+            f"need centres (M, D) and latents (M, Q) with the same M, got {c.shape} and {x.shape}"
+        )
+    if not ridge >= 0:
+        raise SpecError(f"ridge must be non-negative, got {ridge}")
+    return _ridge_solve(pose_kernel(c, None, inverse_width), x, ridge)
+
+
 def back_constrained_objective(
     params: ArrayLike, problem: GPDMProblem, k_bc: FloatArray
 ) -> tuple[float, FloatArray]:
@@ -1026,17 +1131,23 @@ class GPDM:
         widths follow (the GPDM MAP objective keeps falling that way; the
         reference's 100 restarted rounds stop early on that path).
     back_constraint : bool
-        Kernel back-constrained GPDM (Lawrence & Quinonero-Candela 2006):
+        True (the default, :data:`DEFAULT_BACK_CONSTRAINT`): the kernel
+        back-constrained GPDM (Lawrence & Quinonero-Candela 2006),
         ``X = K_bc A`` with ``K_bc`` the pose kernel (:func:`pose_kernel`)
-        between the centred training poses; A is optimised instead of X
-        (initialised so that ``K_bc A`` fits the PCA latents), and
-        :meth:`project` maps new poses exactly as the training ones.
+        between the centred training poses as centres; A is optimised
+        instead of X (initialised so that ``K_bc A`` fits the PCA latents),
+        and :meth:`project` maps new poses exactly as the training ones.
+        False: the free GPDM of the paper and the reference code (X
+        optimised directly), projected by kernel regression onto ``X_``.
+        The module docstring has the measured comparison.
     bc_inverse_width : float, optional
         Inverse width of the pose kernel; default the median heuristic
         (:func:`median_inverse_width` of the centred training poses).
     bc_ridge : float
-        Ridge of the kernel solves: the back-constraint initialisation and,
-        for a free GPDM, the kernel regression behind :meth:`project`.
+        Ridge of the kernel solves, relative to the pose kernel's unit
+        diagonal: the back-constraint initialisation and, for a free GPDM,
+        the kernel regression behind :meth:`project`
+        (:func:`kernel_regression_weights`).
 
     Attributes
     ----------
@@ -1076,6 +1187,12 @@ class GPDM:
         A of the projection ``x* = k(y* - mean_, bc_centres_) A``.
     bc_inverse_width_ : float
         Inverse width of the projection's pose kernel.
+    projection_ : {"bc", "kr"}
+        How :meth:`project` was made: "bc", the back-constraint that made
+        ``X_`` (exact on training poses); "kr", kernel regression onto ``X_``.
+    rec_weights_ : (N, D) float array
+        ``K_Y^-1 Y`` (Y centred) of the GP mean ``reconstruct(x*) = mean_ +
+        k(x*, X_) rec_weights_``.
     """
 
     def __init__(
@@ -1096,7 +1213,7 @@ class GPDM:
         log_every: int = 10,
         callback: Callable[[RoundInfo], None] | None = None,
         warm_start: bool = False,
-        back_constraint: bool = False,
+        back_constraint: bool = DEFAULT_BACK_CONSTRAINT,
         bc_inverse_width: float | None = None,
         bc_ridge: float = 1e-3,
     ) -> None:
@@ -1286,8 +1403,14 @@ class GPDM:
         self.bc_weights_ = (
             weights
             if k_bc is not None
-            else _ridge_solve(pose_kernel(yc, None, gamma_bc), x, self.bc_ridge)
+            else kernel_regression_weights(yc, x, gamma_bc, self.bc_ridge)
         )
+        self.projection_ = "bc" if k_bc is not None else "kr"
+        # The GP mean's weights, once: reconstruct() and refine() then cost a kernel row.
+        k_y = rbf(x, None, beta)
+        k_y.flat[:: n + 1] += 1.0 / beta[2]
+        u_y, _ = cholesky_upper(k_y)
+        self.rec_weights_ = np.ascontiguousarray(_potrs(u_y, yc, lower=0)[0])
         self.X_ = x
         self.beta_ = beta
         self.alpha_ = alpha
@@ -1327,6 +1450,23 @@ class GPDM:
         self._check_fitted()
         return objective_terms(self.params_, self.problem_)
 
+    def _poses(self, poses: ArrayLike) -> FloatArray:
+        ys = np.asarray(poses, dtype=np.float64)
+        d = self.mean_.shape[0]
+        if ys.ndim != 2 or ys.shape[1] != d:
+            raise SpecError(
+                f"poses must be (M, {d}) like the training poses, got shape {ys.shape}; "
+                "pass one frame as poses[None, :]"
+            )
+        return ys
+
+    def _latents(self, latents: ArrayLike) -> FloatArray:
+        xs = np.asarray(latents, dtype=np.float64)
+        q = self.X_.shape[1]
+        if xs.ndim != 2 or xs.shape[1] != q:
+            raise SpecError(f"latents must be (M, {q}), got shape {xs.shape}")
+        return xs
+
     def reconstruct(self, latents: ArrayLike) -> FloatArray:
         """GP mean poses of latent points: ``mean_ + k(x*, X) K_Y^-1 Y``.
 
@@ -1339,23 +1479,18 @@ class GPDM:
         (M, D) float array
         """
         self._check_fitted()
-        xs = np.asarray(latents, dtype=np.float64)
-        if xs.ndim != 2 or xs.shape[1] != self.X_.shape[1]:
-            raise SpecError(f"latents must be (M, {self.X_.shape[1]}), got shape {xs.shape}")
-        n = self.X_.shape[0]
-        k = rbf(self.X_, None, self.beta_)
-        k.flat[:: n + 1] += 1.0 / self.beta_[2]
-        u, _ = cholesky_upper(k)
-        a, _ = _potrs(u, self.problem_.y, lower=0)
-        out: FloatArray = rbf(xs, self.X_, self.beta_) @ a + self.mean_
+        xs = self._latents(latents)
+        out: FloatArray = rbf(xs, self.X_, self.beta_) @ self.rec_weights_ + self.mean_
         return out
 
     def project(self, poses: ArrayLike) -> FloatArray:
         """Latent points of new poses by the pose-kernel map ``k(y* - mean_, centres) A``.
 
-        With ``back_constraint=True`` this is exactly how the training latents
-        were made (``project(training poses) == X_``); for a freely fitted GPDM
-        it is kernel regression onto ``X_`` (``A = (K + bc_ridge I)^-1 X_``).
+        With ``back_constraint=True`` (the default) this is exactly how the
+        training latents were made (``project(training poses) == X_`` to
+        rounding); for a freely fitted GPDM it is kernel regression onto
+        ``X_`` (``A = (K + bc_ridge I)^-1 X_``), which reproduces ``X_`` only
+        approximately. One (M, N) kernel and an (M, N) x (N, Q) product.
 
         Parameters
         ----------
@@ -1368,12 +1503,141 @@ class GPDM:
         (M, Q) float array
         """
         self._check_fitted()
-        ys = np.asarray(poses, dtype=np.float64)
-        if ys.ndim != 2 or ys.shape[1] != self.mean_.shape[0]:
-            raise SpecError(f"poses must be (M, {self.mean_.shape[0]}), got shape {ys.shape}")
+        ys = self._poses(poses)
         k = pose_kernel(ys - self.mean_, self.bc_centres_, self.bc_inverse_width_)
         out: FloatArray = k @ self.bc_weights_
         return out
+
+    def reconstruction_cost(self, poses: ArrayLike, latents: ArrayLike) -> FloatArray:
+        """Per-frame cost ``E(x*) = 1/2 sum_d w_d^2 (y*_d - f_d(x*))^2`` that :meth:`refine` lowers.
+
+        ``f = reconstruct``: the data term of ``-ln p(y* | x*, X, Y)`` with the
+        GP's per-channel scales w, at a fixed variance (see :meth:`refine`).
+
+        Parameters
+        ----------
+        poses : (M, D) float array
+            Not centred, as for :meth:`project`.
+        latents : (M, Q) float array
+
+        Returns
+        -------
+        (M,) float array
+        """
+        self._check_fitted()
+        ys, xs = self._poses(poses), self._latents(latents)
+        if xs.shape[0] != ys.shape[0]:
+            raise SpecError(f"{ys.shape[0]} poses but {xs.shape[0]} latent points")
+        r = (ys - self.reconstruct(xs)) * self.w_
+        cost: FloatArray = 0.5 * np.einsum("md,md->m", r, r)
+        return cost
+
+    def refine(
+        self, poses: ArrayLike, latents: ArrayLike | None = None, n_steps: int = REFINE_STEPS
+    ) -> FloatArray:
+        """Latent points of new poses, improved by a few Levenberg-Marquardt steps.
+
+        Starts from ``latents`` (default :meth:`project` of the poses) and
+        lowers :meth:`reconstruction_cost` frame by frame, the training
+        latents and hyperparameters held fixed; a step is kept only if it
+        lowers the frame's cost, so the cost never increases, and no step is
+        longer than the reconstruction kernel's length scale
+        ``1 / sqrt(beta_1)``, so points stay near the training curve. This is the
+        reconstruction likelihood at a fixed variance: the full
+        ``-ln p(y*|x*)`` with the GP's predictive variance is *not* used,
+        because for a pose the model explains poorly (a held-back trial) it
+        is lowest far from the training latents, where the variance is
+        largest and the mean is the mean pose (measured: it made held-back
+        reconstructions worse than the mean pose).
+
+        Not the default projection: it lowers held-back reconstruction error
+        but makes projected curves rougher, and it is iterative (no longer
+        one kernel row times a matrix); see the module docstring.
+
+        Parameters
+        ----------
+        poses : (M, D) float array
+            Not centred, as for :meth:`project`.
+        latents : (M, Q) float array, optional
+            Starting points; default ``project(poses)``.
+        n_steps : int
+            Levenberg-Marquardt steps (0 returns the start).
+
+        Returns
+        -------
+        (M, Q) float array
+        """
+        self._check_fitted()
+        ys = self._poses(poses)
+        x = self.project(ys) if latents is None else self._latents(latents).copy()
+        if x.shape[0] != ys.shape[0]:
+            raise SpecError(f"{ys.shape[0]} poses but {x.shape[0]} starting latent points")
+        if n_steps < 0:
+            raise SpecError(f"n_steps must be >= 0, got {n_steps}")
+        target = (ys - self.mean_) * self.w_
+        bw = self.rec_weights_ * self.w_  # weighted residual r = target - k(x, X) bw
+        cost, grad, hess = _refine_terms(x, target, self.X_, self.beta_, bw)
+        q = x.shape[1]
+        damping = np.full(x.shape[0], _REFINE_DAMPING)
+        eye = np.eye(q)
+        tiny = np.finfo(np.float64).tiny
+        max_step = 1.0 / math.sqrt(float(self.beta_[0]))
+        for _ in range(n_steps):
+            # Marquardt damping scaled by the mean curvature keeps the step size-free.
+            curv = np.maximum(np.trace(hess, axis1=1, axis2=2) / q, tiny)
+            lhs = hess + (damping * curv)[:, None, None] * eye
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                step = np.linalg.solve(lhs, -grad[:, :, None])[:, :, 0]
+                # At most one length scale of K_Y per step: where the curvature vanishes
+                # (far from X_) an undamped step would throw the point out to where the
+                # reconstruction is the mean pose, a point lost to the daemon's curve.
+                length = np.linalg.norm(step, axis=1)
+                step *= np.minimum(1.0, max_step / length)[:, None]
+                trial = x + step
+                c_new, g_new, h_new = _refine_terms(trial, target, self.X_, self.beta_, bw)
+            ok = c_new < cost  # False for NaN: a failed step is simply rejected
+            x[ok], cost[ok], grad[ok], hess[ok] = trial[ok], c_new[ok], g_new[ok], h_new[ok]
+            damping = np.where(ok, damping / 3.0, damping * 10.0)
+        return x
+
+
+def _refine_terms(
+    x: FloatArray, target: FloatArray, centres: FloatArray, beta: FloatArray, bw: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Cost, gradient and Gauss-Newton curvature of ``1/2 |target - k(x, centres) bw|^2``.
+
+    Parameters
+    ----------
+    x : (M, Q) float array
+    target : (M, D) float array
+        Weighted centred poses ``(y* - mean) w``.
+    centres : (N, Q) float array
+        Training latents.
+    beta : (3,) float array
+        Reconstruction kernel hyperparameters.
+    bw : (N, D) float array
+        ``K_Y^-1 Y`` times w.
+
+    Returns
+    -------
+    cost : (M,) float array
+    grad : (M, Q) float array
+    hess : (M, Q, Q) float array
+        ``J^T J`` with ``J = d f / d x`` (M, D, Q), positive semi-definite.
+    """
+    k = rbf(x, centres, beta)  # (M, N)
+    kb = k @ bw
+    r = target - kb
+    cost = 0.5 * np.einsum("md,md->m", r, r)
+    # d k_mn / d x_mq = -beta_1 (x_mq - X_nq) k_mn, so column q of J is
+    # -beta_1 (x_q kb - (k X_q) bw): Q products of the (M, N) kernel, no (M, N, Q) array.
+    q = x.shape[1]
+    jac = np.empty((x.shape[0], bw.shape[1], q))
+    for j in range(q):
+        jac[:, :, j] = -float(beta[0]) * (x[:, j, None] * kb - (k * centres[:, j]) @ bw)
+    grad = -np.einsum("md,mdq->mq", r, jac)
+    hess = np.einsum("mdq,mdp->mqp", jac, jac)
+    return cost, grad, hess
 
 
 def reference_poses(frames: ArrayLike, channels: Sequence[str], step: int = 4) -> FloatArray:

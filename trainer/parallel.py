@@ -4,7 +4,10 @@ GPDM fits of different motions (or classes) share nothing, so they spread
 over processes without coordination. Locally joblib's process pool runs them
 (``n_jobs``); ``scheduler="tcp://host:8786"`` sends the same calls to a Dask
 distributed scheduler instead. Results come back in the order of the inputs
-either way, so a parallel run gives exactly the serial result.
+either way. Every fit runs with one BLAS thread, in this process as in the
+workers: a GPDM fit amplifies rounding, and a multi-threaded BLAS sums in
+another order, so only then does a parallel run give exactly the serial result
+(small kernel matrices gain nothing from more threads anyway).
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
+
+from threadpoolctl import threadpool_limits
 
 from motiond.errors import ConfigError
 
@@ -53,13 +58,18 @@ def run_parallel(
     if scheduler is not None:
         return _run_dask(func, work, scheduler, connect_timeout)
     if n_jobs == 1 or len(work) <= 1:
-        return [func(item) for item in work]
+        with threadpool_limits(limits=1, user_api="blas"):
+            return [func(item) for item in work]
     from joblib import Parallel, delayed
 
-    # Each fit already uses one BLAS thread best on small matrices; more
-    # processes, not threads, is what scales here.
     parallel = Parallel(n_jobs=n_jobs, backend="loky", inner_max_num_threads=1)
     return list(parallel(delayed(func)(item) for item in work))
+
+
+def _one_thread(func: Callable[..., _T], item: Any) -> _T:
+    """``func(item)`` with one BLAS thread (Dask workers do not limit it themselves)."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return func(item)
 
 
 def _run_dask(
@@ -81,7 +91,7 @@ def _run_dask(
     try:
         _log.info("sending %d fits to %s", len(work), scheduler)
         # pure=False: identical arguments are still separate fits, never deduplicated.
-        futures = client.map(func, work, pure=False)
+        futures = client.map(_one_thread, [func] * len(work), work, pure=False)
         results: list[_T] = client.gather(futures)
         return results
     finally:
