@@ -22,10 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond import __version__
+from motiond.data import read_index
 from motiond.errors import ConfigError
 from motiond.models.distances import distance_matrix, max_normalize, nearest_other
 from motiond.models.invariants import curve_invariants
 from motiond.models.preprocess import Preprocessor
+from motiond.trainer.gpdm import GPDM
 from motiond.trainer.loader import load_motion
 from motiond.trainer.parallel import run_parallel
 from motiond.trainer.pca import PCALatent
@@ -90,8 +92,6 @@ class Description:
 
 def read_labels(path: str | Path) -> dict[Path, str]:
     """``{resolved file path: label}`` from a TSV with ``file`` and ``label`` columns."""
-    from motiond.data import read_index
-
     path = Path(path)
     return {(path.parent / row.file).resolve(): row.label for row in read_index(path)}
 
@@ -147,8 +147,6 @@ class _Job:
 def _latent_curve(poses: FloatArray, settings: LatentSettings) -> FloatArray:
     if settings.method == "pca":
         return PCALatent(settings.n_latent).fit_transform(poses)
-    from motiond.trainer.gpdm import GPDM
-
     model = GPDM(
         n_latent=settings.n_latent,
         dynamics_order=settings.dynamics_order,

@@ -11,6 +11,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from motiond.errors import ConfigError
+
 DATA_ENV = "MOTIOND_DATA"
 
 
@@ -41,8 +43,6 @@ def read_index(path: str | Path) -> list[IndexRow]:
         reader = csv.DictReader(fh, delimiter="\t")
         missing = {"file", "label"} - set(reader.fieldnames or ())
         if missing:
-            from motiond.errors import ConfigError
-
             raise ConfigError(
                 f"{path}: a labels table needs the columns 'file' and 'label'; "
                 f"missing {sorted(missing)} (has {reader.fieldnames})"
