@@ -1,0 +1,375 @@
+"""Export of the per-class GPDM projections as one ONNX graph (``projection.onnx``).
+
+The daemon projects every incoming feature frame into the latent space of
+every class. It runs that with onnxruntime, batching the frames of many
+streams into one call, so the graph takes ``(N, F)`` frames and returns the
+``(N, C, Q)`` latent points of all C classes at once.
+
+What is inside the graph and what is not: the stateful preprocessing steps
+(root velocities, angle unwrapping, resampling) need each stream's history
+and stay in numpy in the daemon, which feeds the graph what
+``PreprocessStream(spec, rate, normalize=False)`` emits. The stateless last
+step, the fitted ``(x - mean_) / scale_`` of the
+:class:`~motiond.models.preprocess.Preprocessor`, is in the graph. Then, for
+each class, :meth:`GPDM.project <motiond.trainer.gpdm.GPDM.project>`:
+``x* = k(z - mean_c, centres_c) A_c`` with the pose kernel
+``k(a, b) = exp(-gamma_c / 2 |a - b|^2)`` (:func:`~motiond.trainer.gpdm.pose_kernel`,
+``gamma_c = bc_inverse_width_``).
+
+Graph layout (all float32; M = total centres of all classes):
+
+* input ``features`` ``(N, F)``: unnormalised feature frames, columns in
+  ``Preprocessor.feature_names_`` order;
+* ``z = (features - preprocess_mean) / preprocess_scale``;
+* the kernel's exponent ``-gamma / 2 |z - c|^2`` against the centres of all
+  classes at once, ``(N, M)``, by one Gemm: ``[z, |z|^2] B + b`` with
+  ``B = [gamma C^T; -gamma / 2]`` and ``b = -gamma / 2 |C|^2`` (``gamma`` per
+  centre: its class's), then clipped at 0 (a squared distance clipped at 0,
+  as :func:`~motiond.trainer.kernels.sq_dists` does). Each class's mean is
+  folded into its centres (``|z - m_c - C_j| = |z - (m_c + C_j)|``, added in
+  float64 before the one rounding to float32), so one product serves every
+  class;
+* ``kernel = exp(exponent)``;
+* ``kernel`` is split per class and each block multiplied by that class's A
+  (a block-diagonal A would multiply C times as many zeros as entries);
+  the C ``(N, Q)`` results are concatenated and reshaped to ``(N, C, Q)``;
+* output ``latents`` ``(N, C, Q)``: ``latents[:, c]`` is class
+  ``class_order[c]``.
+
+One output rather than one per class: the daemon then reads one contiguous
+array per batch and indexes classes by position, and the class order lives
+in the metadata beside it.
+
+``metadata_props`` (strings): ``motiond.format`` (``"motiond-projection"``),
+``motiond.format_version`` (:data:`FORMAT_VERSION`), ``motiond.class_order``
+(JSON list of the C labels), ``motiond.feature_names`` (JSON list of the F
+names), ``motiond.latent_dims`` (Q), ``motiond.centres`` (JSON list of M_c per
+class), ``motiond.input`` (what the input is).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from numpy.typing import ArrayLike, NDArray
+from onnx import TensorProto, helper, numpy_helper
+
+from motiond.errors import BundleError, NotFittedError, SpecError
+from motiond.models.preprocess import Preprocessor
+from motiond.trainer.gpdm import GPDM
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "DEFAULT_OPSET",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "INPUT_NAME",
+    "OUTPUT_NAME",
+    "build_projection_graph",
+    "load_session",
+    "project_reference",
+    "run_projection",
+    "save_projection",
+    "session_metadata",
+]
+
+#: ONNX opset of the exported graph (onnxruntime >= 1.14 runs it).
+DEFAULT_OPSET = 18
+FORMAT_NAME = "motiond-projection"
+#: Version of the graph layout and metadata described in the module docstring.
+FORMAT_VERSION = 1
+INPUT_NAME = "features"
+OUTPUT_NAME = "latents"
+_META = "motiond."
+
+
+def _f32(name: str, value: ArrayLike) -> TensorProto:
+    """A float32 initializer from float64 values (one rounding, at the end)."""
+    return numpy_helper.from_array(np.asarray(value, dtype=np.float64).astype(np.float32), name)
+
+
+def _i64(name: str, value: ArrayLike) -> TensorProto:
+    return numpy_helper.from_array(np.asarray(value, dtype=np.int64), name)
+
+
+def _check_inputs(preprocessor: Preprocessor, models: Mapping[str, GPDM]) -> tuple[int, int]:
+    """Check that the spec and models fit together; return (F, Q)."""
+    if not hasattr(preprocessor, "mean_"):
+        raise NotFittedError("the Preprocessor is not fitted; fit it before exporting")
+    if not models:
+        raise SpecError("no class models to export; pass a mapping of at least one label to GPDM")
+    f = len(preprocessor.feature_names_)
+    qs = set()
+    for label, m in models.items():
+        if not hasattr(m, "bc_weights_"):
+            raise NotFittedError(f"the GPDM of class {label!r} is not fitted")
+        if m.mean_.shape[0] != f:
+            raise SpecError(
+                f"the GPDM of class {label!r} takes {m.mean_.shape[0]} features but the "
+                f"Preprocessor emits {f}; export models fitted on this Preprocessor's output"
+            )
+        qs.add(int(m.bc_weights_.shape[1]))
+    if len(qs) != 1:
+        raise SpecError(
+            f"the class models have latent dimensions {sorted(qs)}; one (N, C, Q) output "
+            "needs the same Q for every class"
+        )
+    return f, qs.pop()
+
+
+def build_projection_graph(
+    preprocessor: Preprocessor,
+    models: Mapping[str, GPDM],
+    *,
+    opset: int = DEFAULT_OPSET,
+) -> onnx.ModelProto:
+    """The ONNX model ``(N, F) unnormalised features -> (N, C, Q) latents`` of all classes.
+
+    Parameters
+    ----------
+    preprocessor : Preprocessor
+        The fitted spec the models' training poses came from; its
+        ``mean_`` and ``scale_`` are applied in the graph.
+    models : mapping of C labels to fitted GPDM
+        Every class's model, in the output's class order; all take F
+        features and have the same Q.
+    opset : int
+        ONNX opset (default :data:`DEFAULT_OPSET`; >= 13 needed).
+
+    Returns
+    -------
+    onnx.ModelProto
+        Checked by :func:`onnx.checker.check_model`; the layout and
+        metadata are in the module docstring.
+
+    Raises
+    ------
+    SpecError
+        Models that do not take the Preprocessor's F features, differing Q,
+        no models, or an opset below 13.
+    NotFittedError
+        An unfitted Preprocessor or model.
+    """
+    if opset < 13:
+        raise SpecError(f"opset {opset} is too old; the graph needs opset 13 or later")
+    f, q = _check_inputs(preprocessor, models)
+    labels = list(models)
+    # Each class's mean folded into its centres, in float64 before the one rounding to float32.
+    centres = [m.bc_centres_ + m.mean_ for m in models.values()]
+    sizes = [c.shape[0] for c in centres]
+    all_centres = np.concatenate(centres)
+    gamma = np.concatenate(
+        [np.full(n, m.bc_inverse_width_) for n, m in zip(sizes, models.values(), strict=True)]
+    )
+
+    # The kernel's exponent in one Gemm: -gamma/2 |z - c|^2 = [z, |z|^2] B + b with
+    # B = [gamma C^T; -gamma/2] and b = -gamma/2 |C|^2 (gamma per centre, its class's), so
+    # besides the Gemm only the clip and the Exp pass over the (N, M) intermediate.
+    exponent_weights = np.vstack([gamma * all_centres.T, -0.5 * gamma])
+    exponent_bias = -0.5 * gamma * np.einsum("ij,ij->i", all_centres, all_centres)
+    initializers = [
+        _f32("preprocess_mean", preprocessor.mean_),
+        _f32("preprocess_scale", preprocessor.scale_),
+        _f32("exponent_weights", exponent_weights),
+        _f32("exponent_bias", exponent_bias[None, :]),
+        _f32("zero", 0.0),
+        _i64("norm_axes", [1]),
+        _i64("output_shape", [0, len(labels), q]),
+    ]
+    if len(labels) > 1:
+        initializers.append(_i64("class_sizes", sizes))
+    initializers += [_f32(f"a_{i}", m.bc_weights_) for i, m in enumerate(models.values())]
+    nodes = [
+        helper.make_node("Sub", ["features", "preprocess_mean"], ["centred"], name="centre"),
+        helper.make_node("Div", ["centred", "preprocess_scale"], ["z"], name="scale"),
+        helper.make_node(
+            "ReduceSumSquare", ["z", "norm_axes"], ["z_sq_norm"], name="z_sq_norm", keepdims=1
+        ),
+        helper.make_node("Concat", ["z", "z_sq_norm"], ["z_aug"], name="augment", axis=1),
+        helper.make_node(
+            "Gemm",
+            ["z_aug", "exponent_weights", "exponent_bias"],
+            ["exponent_raw"],
+            name="exponent",
+        ),
+        # The expansion can round above 0 (a negative squared distance) for a frame on a
+        # centre; sq_dists clips the distance at 0 there, this the exponent.
+        helper.make_node("Min", ["exponent_raw", "zero"], ["exponent_clipped"], name="clip"),
+        helper.make_node("Exp", ["exponent_clipped"], ["kernel"], name="kernel"),
+    ]
+    parts = [f"latents_{i}" for i in range(len(labels))]
+    if len(labels) == 1:
+        nodes.append(helper.make_node("MatMul", ["kernel", "a_0"], [parts[0]], name="project_0"))
+    else:
+        blocks = [f"kernel_{i}" for i in range(len(labels))]
+        nodes.append(
+            helper.make_node("Split", ["kernel", "class_sizes"], blocks, name="split", axis=1)
+        )
+        nodes += [
+            helper.make_node("MatMul", [b, f"a_{i}"], [p], name=f"project_{i}")
+            for i, (b, p) in enumerate(zip(blocks, parts, strict=True))
+        ]
+    nodes.append(helper.make_node("Concat", parts, ["latents_flat"], name="concat", axis=1))
+    nodes.append(
+        helper.make_node("Reshape", ["latents_flat", "output_shape"], [OUTPUT_NAME], name="reshape")
+    )
+    graph = helper.make_graph(
+        nodes,
+        "motiond_projection",
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", f])],
+        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", len(labels), q])],
+        initializer=initializers,
+    )
+    opset_id = helper.make_opsetid("", opset)
+    model = helper.make_model(
+        graph,
+        opset_imports=[opset_id],
+        # The lowest IR version that carries this opset, so older runtimes load it too.
+        ir_version=helper.find_min_ir_version_for([opset_id]),
+        producer_name="motiond",
+        doc_string="Per-class GPDM back-constraint projections; see motiond.trainer.onnx_export",
+    )
+    meta = {
+        "format": FORMAT_NAME,
+        "format_version": str(FORMAT_VERSION),
+        "class_order": json.dumps(labels),
+        "feature_names": json.dumps(list(preprocessor.feature_names_)),
+        "latent_dims": str(q),
+        "centres": json.dumps(sizes),
+        "input": "features before centring and scaling: PreprocessStream(normalize=False) output",
+    }
+    helper.set_model_props(model, {_META + k: v for k, v in meta.items()})
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def project_reference(
+    preprocessor: Preprocessor, models: Mapping[str, GPDM], features: ArrayLike
+) -> FloatArray:
+    """What the graph computes, through the models' own numpy code (float64).
+
+    Parameters
+    ----------
+    preprocessor : Preprocessor
+    models : mapping of C labels to fitted GPDM
+    features : (N, F) float array
+        Unnormalised features, as the graph's input.
+
+    Returns
+    -------
+    (N, C, Q) float array
+        ``[:, c]`` is ``models[label_c].project((features - mean_) / scale_)``.
+    """
+    _check_inputs(preprocessor, models)
+    x = np.asarray(features, dtype=np.float64)
+    z = (x - preprocessor.mean_) / preprocessor.scale_
+    return np.stack([m.project(z) for m in models.values()], axis=1)
+
+
+def save_projection(path: str | Path, model: onnx.ModelProto) -> Path:
+    """Write ``model`` to ``path`` (e.g. ``bundle/projection.onnx``); return the path."""
+    p = Path(path)
+    onnx.save_model(model, str(p))
+    return p
+
+
+def load_session(path: str | Path, *, intra_op_threads: int = 1) -> ort.InferenceSession:
+    """An onnxruntime session for an exported projection, set up for the daemon.
+
+    Sequential execution, one inter-op thread, ``intra_op_threads`` intra-op
+    threads (default 1) and no spinning: the daemon runs many small calls
+    beside its own threads, and spinning workers would burn the cores they
+    wait on.
+
+    Parameters
+    ----------
+    path : str or Path
+    intra_op_threads : int
+
+    Returns
+    -------
+    onnxruntime.InferenceSession
+
+    Raises
+    ------
+    BundleError
+        The file is missing, not an ONNX model onnxruntime accepts, or not a
+        motiond projection of format :data:`FORMAT_VERSION`.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise BundleError(
+            f"{p}: projection graph not found; expected the projection.onnx that "
+            "trainer.onnx_export.save_projection writes; re-export the bundle"
+        )
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = intra_op_threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    try:
+        session = ort.InferenceSession(
+            str(p), sess_options=opts, providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # onnxruntime raises its own untyped pybind errors
+        raise BundleError(
+            f"{p}: onnxruntime cannot load it as a model ({exc}); re-export it"
+        ) from exc
+    meta = session.get_modelmeta().custom_metadata_map
+    fmt, version = meta.get(_META + "format"), meta.get(_META + "format_version")
+    if fmt != FORMAT_NAME or version != str(FORMAT_VERSION):
+        raise BundleError(
+            f"{p}: expected a {FORMAT_NAME} graph of format version {FORMAT_VERSION}, got "
+            f"format {fmt!r} version {version!r}; re-export it with this motiond"
+        )
+    return session
+
+
+def session_metadata(session: ort.InferenceSession) -> dict[str, Any]:
+    """The motiond metadata of a loaded projection, decoded (class order, feature names, ...)."""
+    meta = session.get_modelmeta().custom_metadata_map
+    return {
+        "format_version": int(meta[_META + "format_version"]),
+        "class_order": json.loads(meta[_META + "class_order"]),
+        "feature_names": json.loads(meta[_META + "feature_names"]),
+        "latent_dims": int(meta[_META + "latent_dims"]),
+        "centres": json.loads(meta[_META + "centres"]),
+    }
+
+
+def run_projection(session: ort.InferenceSession, features: ArrayLike) -> NDArray[np.float32]:
+    """Run a loaded projection on a batch of frames.
+
+    Parameters
+    ----------
+    session : onnxruntime.InferenceSession
+        From :func:`load_session`.
+    features : (N, F) float array
+        Unnormalised features (cast to float32 here).
+
+    Returns
+    -------
+    (N, C, Q) float32 array
+
+    Raises
+    ------
+    SpecError
+        ``features`` is not (N, F) with the graph's F.
+    """
+    x = np.ascontiguousarray(features, dtype=np.float32)
+    f = session.get_inputs()[0].shape[1]
+    if x.ndim != 2 or x.shape[1] != f:
+        raise SpecError(
+            f"the projection takes (N, {f}) feature frames (the Preprocessor's features, "
+            f"unnormalised), got an array of shape {x.shape}; pass one frame as frame[None, :]"
+        )
+    out: NDArray[np.float32] = session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+    return out
