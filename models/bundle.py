@@ -1,0 +1,236 @@
+"""The model bundle container: a directory of files and a manifest that vouches for them.
+
+A bundle is what ``motiond train`` writes and ``motiond serve`` loads. This
+module knows only the container: which files there are, their sha256, the
+format and its version, and the manifest's other fields as given. What the
+files hold (the projection graph, the prototypes) is for their own readers.
+
+Layout::
+
+    BUNDLE/
+      manifest.json        {"format": "motiond-bundle", "format_version": 1,
+                            "created": "2026-12-13T20:43:00Z",
+                            "files": {"projection.onnx": {"sha256": "...", "bytes": 123}, ...},
+                            ...other fields...}
+      projection.onnx
+      prototypes.npz
+
+Reading a bundle checks the format name, the version, that every listed file
+is there with its hash, and that no name leaves the directory; anything else
+is a :class:`~motiond.errors.BundleError` that says which check failed.
+Arrays travel as ``.npz`` written and read without pickle.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from motiond.errors import BundleError
+
+BUNDLE_FORMAT = "motiond-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+#: Manifest keys this module owns; callers may not set them.
+RESERVED_KEYS = frozenset({"format", "format_version", "created", "files"})
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of ``data``."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def _check_name(name: str) -> str:
+    """A file name inside the bundle: relative, no ``..``, not the manifest."""
+    pure = PurePosixPath(name)
+    if (
+        not name
+        or pure.is_absolute()
+        or any(part in ("..", "") for part in pure.parts)
+        or "\\" in name
+        or name == MANIFEST
+    ):
+        raise BundleError(
+            f"bundle file name {name!r} is not allowed: names are relative paths inside "
+            f"the bundle, without '..', and {MANIFEST!r} is the bundle's own"
+        )
+    return str(pure)
+
+
+def write_bundle(
+    path: str | Path,
+    files: Mapping[str, bytes],
+    manifest: Mapping[str, Any],
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Write a bundle directory atomically.
+
+    Parameters
+    ----------
+    path : directory to create
+    files : mapping name -> bytes
+        The bundle's files (names may contain ``/`` for subfolders).
+    manifest : mapping
+        JSON-ready fields for ``manifest.json`` besides the reserved
+        ``format``, ``format_version``, ``created`` and ``files``.
+    overwrite : bool
+        Replace an existing bundle at ``path``.
+
+    Returns
+    -------
+    Path
+        The bundle directory.
+    """
+    target = Path(path)
+    clash = RESERVED_KEYS & set(manifest)
+    if clash:
+        raise BundleError(f"manifest fields {sorted(clash)} are set by the bundle writer itself")
+    if target.exists() and not overwrite:
+        raise BundleError(f"{target} exists; pass overwrite=True (--force) to replace it")
+    names = {_check_name(n): data for n, data in files.items()}
+    record = {
+        "format": BUNDLE_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "files": {
+            n: {"sha256": sha256_bytes(d), "bytes": len(d)} for n, d in sorted(names.items())
+        },
+        **dict(manifest),
+    }
+    try:
+        text = json.dumps(record, indent=2, sort_keys=False, allow_nan=False) + "\n"
+    except (TypeError, ValueError) as exc:
+        raise BundleError(f"manifest is not JSON-ready: {exc}") from exc
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Build beside the target and rename, so a reader never sees half a bundle.
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        for name, data in names.items():
+            dest = staging / name
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(data)
+        (staging / MANIFEST).write_text(text, encoding="utf-8")
+        if target.exists():
+            old = target.with_name(f".{target.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(target, old)
+            os.replace(staging, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle on disk.
+
+    Attributes
+    ----------
+    root : the bundle directory
+    manifest : the parsed ``manifest.json``
+    """
+
+    root: Path
+    manifest: Mapping[str, Any]
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """Names of the bundle's files, sorted."""
+        return tuple(sorted(self.manifest["files"]))
+
+    def path(self, name: str) -> Path:
+        """Path of one listed file."""
+        if name not in self.manifest["files"]:
+            raise BundleError(f"{self.root}: the bundle has no file {name!r} (it has {self.files})")
+        return self.root / name
+
+    def read_bytes(self, name: str) -> bytes:
+        """Contents of one listed file."""
+        return self.path(name).read_bytes()
+
+
+def read_bundle(path: str | Path) -> Bundle:
+    """Open a bundle, checking its format, version and every file's sha256.
+
+    Raises
+    ------
+    BundleError
+        Naming the check that failed: missing or unreadable manifest, another
+        format, an unsupported version, a missing file, a hash mismatch, or
+        a file name outside the bundle.
+    """
+    root = Path(path)
+    manifest_path = root / MANIFEST
+    if not manifest_path.is_file():
+        raise BundleError(f"{root} is not a motiond bundle: it has no {MANIFEST}")
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{manifest_path}: cannot read the manifest: {exc}") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
+        got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise BundleError(f"{manifest_path}: format is {got!r}, expected {BUNDLE_FORMAT!r}")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise BundleError(
+            f"{manifest_path}: bundle format version {version!r} is not supported "
+            f"(this motiond reads version {FORMAT_VERSION}); retrain the bundle or upgrade motiond"
+        )
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        raise BundleError(f"{manifest_path}: 'files' must map file names to their sha256")
+    for name, entry in files.items():
+        _check_name(name)
+        file_path = root / name
+        if not file_path.is_file():
+            raise BundleError(f"{root}: file {name!r} listed in the manifest is missing")
+        digest = entry.get("sha256") if isinstance(entry, dict) else None
+        actual = sha256_bytes(file_path.read_bytes())
+        if digest != actual:
+            raise BundleError(
+                f"{root}: {name!r} has sha256 {actual[:16]}..., the manifest says "
+                f"{str(digest)[:16]}...: the file was changed or damaged; retrain or restore it"
+            )
+    return Bundle(root=root, manifest=manifest)
+
+
+def arrays_to_npz(arrays: Mapping[str, NDArray[Any]]) -> bytes:
+    """``.npz`` bytes of named arrays (numeric or fixed-width string; never objects)."""
+    buffer = io.BytesIO()
+    checked = {}
+    for name, value in arrays.items():
+        arr = np.asarray(value)
+        if arr.dtype.hasobject:
+            raise BundleError(
+                f"array {name!r} has dtype object; bundles hold numbers and strings only "
+                "(no pickle), convert it first"
+            )
+        checked[name] = arr
+    np.savez(buffer, **checked)  # type: ignore[arg-type]
+    return buffer.getvalue()
+
+
+def npz_to_arrays(data: bytes, *, source: str = "<bytes>") -> dict[str, NDArray[Any]]:
+    """Named arrays from ``.npz`` bytes, read without pickle."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return {name: npz[name] for name in npz.files}
+    except (ValueError, OSError) as exc:
+        raise BundleError(f"{source}: not a pickle-free .npz archive: {exc}") from exc
