@@ -471,6 +471,45 @@ def _clip_log(v: float) -> float:
     return LOG_MIN if v < LOG_MIN else LOG_MAX if v > LOG_MAX else v
 
 
+def _rbf_exponent(
+    x: FloatArray, sq_norms: FloatArray, gamma: float, log_scale: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The exponent ``e_ij = log_scale - gamma/2 |x_i - x_j|^2`` of an RBF kernel, by one gemm.
+
+    ``e_ij = [gamma x_i, -h_i, 1] . [x_j, 1, -h_j]`` with ``h = gamma/2 |x|^2 -
+    log_scale/2``; the diagonal is set to ``log_scale`` exactly.
+
+    Parameters
+    ----------
+    x : (M, Q) float array
+    sq_norms : (M,) float array
+        ``|x_i|^2`` (callers often have it already).
+
+    Returns
+    -------
+    e : (M, M) float array
+    h : (M,) float array
+    left : (M, Q + 2) float array
+        ``[gamma x, -h, 1]``; the gradient reuses it (``G @ left`` gives
+        ``gamma G x`` and the row sums of G in one product).
+    """
+    m, q = x.shape
+    h = sq_norms * (0.5 * gamma)
+    h -= 0.5 * log_scale
+    left = np.empty((m, q + 2))
+    left[:, :q] = x
+    left[:, :q] *= gamma
+    left[:, q] = -h
+    left[:, q + 1] = 1.0
+    right = np.empty((q + 2, m))
+    right[:q] = x.T
+    right[q] = 1.0
+    right[q + 1] = -h
+    e: FloatArray = left @ right
+    e.flat[:: m + 1] = log_scale
+    return e, h, left
+
+
 def _evaluate(
     params: FloatArray, prob: GPDMProblem, want_grad: bool, detail: dict[str, float] | None = None
 ) -> tuple[float, FloatArray | None]:
@@ -488,23 +527,9 @@ def _evaluate(
     gam, _, prec, _, a2, a3, a4 = (math.exp(v) for v in logs)
     lam = float(prob.balance)
 
-    # Reconstruction: K_Y = exp(e) + I / prec with e_ij = ln sig - gam/2 |x_i - x_j|^2,
-    # one gemm: e_ij = [gam x_i, -h_i, 1] . [x_j, 1, -h_j], h = gam/2 |x|^2 - ln(sig)/2.
+    # Reconstruction: K_Y = exp(e) + I / prec with e_ij = ln sig - gam/2 |x_i - x_j|^2.
     ls = logs[1]
-    h = np.einsum("ij,ij->i", x, x)
-    h *= 0.5 * gam
-    h -= 0.5 * ls
-    left = np.empty((n, q + 2))
-    left[:, :q] = x
-    left[:, :q] *= gam
-    left[:, q] = -h
-    left[:, q + 1] = 1.0
-    right = np.empty((q + 2, n))
-    right[:q] = x.T
-    right[q] = 1.0
-    right[q + 1] = -h
-    kr = left @ right  # the exponent e
-    kr.flat[:: n + 1] = ls
+    kr, h, left = _rbf_exponent(x, np.einsum("ij,ij->i", x, x), gam, ls)
     np.exp(kr, out=kr)
     logdet_y, kinv, jit_y = _factor_inverse(kr, 1.0 / prec)
     # BLAS directly on Fortran-ordered operands (kinv is symmetric: either view will
@@ -521,23 +546,10 @@ def _evaluate(
         x1 = x[prob._in1]
         xin = np.concatenate((x1, x[prob._in2]), axis=1)
         xout = x[prob._out] - x1
-    m_dyn, qin = xin.shape
+    qin = xin.shape[1]
     la1 = logs[3]
-    xint = xin.T.copy()
-    pm = xin @ xint
-    hd = pm.diagonal() * (0.5 * a2)
-    hd -= 0.5 * la1
-    left_d = np.empty((m_dyn, qin + 2))
-    left_d[:, :qin] = xin
-    left_d[:, :qin] *= a2
-    left_d[:, qin] = -hd
-    left_d[:, qin + 1] = 1.0
-    right = np.empty((qin + 2, m_dyn))
-    right[:qin] = xint
-    right[qin] = 1.0
-    right[qin + 1] = -hd
-    kdr = left_d @ right  # the exponent ed
-    kdr.flat[:: m_dyn + 1] = la1
+    pm = xin @ xin.T.copy()  # the linear kernel's Gram matrix; its diagonal is |x|^2
+    kdr, hd, left_d = _rbf_exponent(xin, pm.diagonal(), a2, la1)
     np.exp(kdr, out=kdr)
     base = pm
     base *= a3
