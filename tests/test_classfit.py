@@ -50,10 +50,11 @@ def test_parallel_fit_equals_serial(data, serial: ClassModels) -> None:
     assert parallel.segments == serial.segments
     for label, model in serial.models.items():
         other = parallel.models[label]
-        np.testing.assert_allclose(other.X_, model.X_, rtol=1e-8, atol=1e-10)
-        np.testing.assert_allclose(other.objective_, model.objective_, rtol=1e-8)
-        np.testing.assert_allclose(other.alpha_, model.alpha_, rtol=1e-8)
-        np.testing.assert_allclose(other.beta_, model.beta_, rtol=1e-8)
+        # One BLAS thread everywhere (run_parallel): the fits are the same to the bit.
+        np.testing.assert_array_equal(other.X_, model.X_)
+        assert other.objective_ == model.objective_
+        np.testing.assert_array_equal(other.alpha_, model.alpha_)
+        np.testing.assert_array_equal(other.beta_, model.beta_)
 
 
 def test_summary_matches_the_models(data, serial: ClassModels) -> None:

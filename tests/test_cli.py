@@ -69,12 +69,9 @@ def test_describe_fits_a_gpdm_per_file_in_parallel(trial_paths, capsys) -> None:
     serial = ["describe", "--json", "--rounds", "5", *trial_paths[:2]]
     assert main(serial) == 0
     again = json.loads(capsys.readouterr().out)
-    # Fits are deterministic: processes change nothing but BLAS rounding (worker
-    # processes run one BLAS thread, which sums in another order).
-    for a, b in zip(again["motions"], report["motions"], strict=True):
-        assert a["name"] == b["name"]
-        for key in ("m0", "m1", "m2", "m3"):
-            assert a["invariants"][key] == pytest.approx(b["invariants"][key], rel=1e-8)
+    # Fits are deterministic and every fit runs with one BLAS thread, in this
+    # process as in the workers, so processes change nothing at all.
+    assert again["motions"] == report["motions"]
 
 
 def test_errors_exit_2_with_a_message(tmp_path, capsys) -> None:

@@ -58,16 +58,23 @@ def run_parallel(
     if scheduler is not None:
         return _run_dask(func, work, scheduler, connect_timeout)
     if n_jobs == 1 or len(work) <= 1:
-        with threadpool_limits(limits=1, user_api="blas"):
-            return [func(item) for item in work]
+        return [_one_thread(func, item) for item in work]
     from joblib import Parallel, delayed
 
     parallel = Parallel(n_jobs=n_jobs, backend="loky", inner_max_num_threads=1)
-    return list(parallel(delayed(func)(item) for item in work))
+    return list(parallel(delayed(_one_thread)(func, item) for item in work))
 
 
 def _one_thread(func: Callable[..., _T], item: Any) -> _T:
-    """``func(item)`` with one BLAS thread (Dask workers do not limit it themselves)."""
+    """``func(item)`` with one BLAS thread, wherever it runs.
+
+    Limited at call time in every process: loky keeps a user's
+    ``OPENBLAS_NUM_THREADS`` in its workers and Dask workers set nothing.
+    threadpoolctl reaches only loaded libraries, so numpy's and scipy's BLAS
+    builds are loaded first.
+    """
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS build beside numpy's)
+
     with threadpool_limits(limits=1, user_api="blas"):
         return func(item)
 
