@@ -1,0 +1,236 @@
+"""Window descriptors, the streaming accumulator and the prototype matcher."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from motiond.errors import NotFittedError, SpecError
+from motiond.models.invariants import curve_invariants
+from motiond.models.recognition import (
+    UNKNOWN,
+    FeatureSpec,
+    PrototypeMatcher,
+    WindowAccumulator,
+    occurrence_rank,
+    window_features,
+    window_invariants,
+    window_sums,
+)
+
+
+def _walk(rng: np.random.Generator, t: int, spaces: int, q: int = 3) -> np.ndarray:
+    return np.cumsum(rng.normal(scale=0.2, size=(t, spaces, q)), axis=0)
+
+
+def test_window_sums_match_direct_invariants_of_each_window() -> None:
+    rng = np.random.default_rng(1)
+    x = _walk(rng, 97, 2)
+    sums = window_sums(x, 20, 7)
+    assert sums.moments.shape == (12, 2, 10)  # (97 - 20) // 7 + 1
+    inv = window_invariants(sums)
+    for j in range(12):
+        seg = x[7 * j : 7 * j + 20]
+        direct = curve_invariants(np.moveaxis(seg, 1, 0))
+        np.testing.assert_allclose(inv[j], direct, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(sums.points[j], seg.sum(axis=0), rtol=1e-12, atol=1e-12)
+
+
+def test_window_sums_of_a_short_curve_are_empty() -> None:
+    sums = window_sums(np.zeros((5, 2, 3)), 10, 2)
+    assert sums.moments.shape == (0, 2, 10)
+    assert sums.points.shape == (0, 2, 3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    window=st.integers(2, 12),
+    hop=st.integers(1, 5),
+    n_streams=st.integers(1, 4),
+)
+def test_accumulator_equals_batch_windows_for_any_interleaving(
+    seed: int, window: int, hop: int, n_streams: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(0, 40, size=n_streams)
+    curves = [_walk(rng, int(n), 2) for n in lengths]
+    slots = rng.choice(50, size=n_streams, replace=False)  # sparse slots force growth
+    acc = WindowAccumulator(window, hop, 2, capacity=1)
+    for s in slots:
+        acc.reset(int(s))
+    # Random interleaving: each step takes a random chunk of a random unfinished stream,
+    # and several chunks go into one update call (so slots repeat within a call).
+    pos = [0] * n_streams
+    got: list[list[np.ndarray]] = [[] for _ in range(n_streams)]
+    while any(p < len(c) for p, c in zip(pos, curves, strict=True)):
+        rows_s, rows_x, owner = [], [], []
+        for _ in range(int(rng.integers(1, 4))):
+            live = [i for i in range(n_streams) if pos[i] < len(curves[i])]
+            if not live:
+                break
+            i = int(rng.choice(live))
+            k = int(rng.integers(1, 6))
+            chunk = curves[i][pos[i] : pos[i] + k]
+            pos[i] += len(chunk)
+            rows_s += [int(slots[i])] * len(chunk)
+            rows_x.append(chunk)
+            owner += [i] * len(chunk)
+        rows, sums = acc.update(np.array(rows_s), np.concatenate(rows_x))
+        assert np.all(np.diff(rows) > 0)
+        for r, m in zip(rows.tolist(), sums.moments, strict=True):
+            got[owner[r]].append(m)
+    for i, c in enumerate(curves):
+        want = window_sums(c, window, hop).moments
+        have = np.array(got[i]).reshape(-1, 2, 10)
+        assert have.shape == want.shape
+        np.testing.assert_allclose(have, want, rtol=1e-9, atol=1e-9)
+
+
+def test_accumulator_stays_exact_over_long_streams() -> None:
+    rng = np.random.default_rng(3)
+    x = _walk(rng, 5000, 1) * 0.1
+    acc = WindowAccumulator(40, 10, 1)
+    acc.reset(0)
+    rows, sums = acc.update(np.zeros(len(x), dtype=int), x)
+    want = window_sums(x, 40, 10)
+    assert rows.size == want.moments.shape[0]
+    np.testing.assert_allclose(sums.moments, want.moments, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(sums.points, want.points, rtol=1e-8, atol=1e-10)
+
+
+def test_reset_starts_a_slot_over() -> None:
+    rng = np.random.default_rng(4)
+    a, b = _walk(rng, 30, 1), _walk(rng, 30, 1)
+    acc = WindowAccumulator(10, 5, 1)
+    acc.reset(0)
+    acc.update(np.zeros(30, dtype=int), a)
+    acc.reset(0)
+    _, sums = acc.update(np.zeros(30, dtype=int), b)
+    np.testing.assert_allclose(sums.moments, window_sums(b, 10, 5).moments, atol=1e-10)
+
+
+def test_accumulator_rejects_unopened_slots_and_bad_shapes() -> None:
+    acc = WindowAccumulator(4, 1, 2, capacity=2)
+    with pytest.raises(SpecError, match="opened"):
+        acc.update(np.array([5]), np.zeros((1, 2, 3)))
+    acc.reset(0)
+    with pytest.raises(SpecError, match="latents"):
+        acc.update(np.array([0]), np.zeros((1, 3, 3)))
+    with pytest.raises(SpecError, match="NaN"):
+        acc.update(np.array([0]), np.full((1, 2, 3), np.nan))
+
+
+def test_occurrence_rank() -> None:
+    np.testing.assert_array_equal(occurrence_rank(np.array([3, 1, 3, 3, 1, 7])), [0, 0, 1, 2, 1, 0])
+    assert occurrence_rank(np.zeros(0, dtype=int)).size == 0
+
+
+def test_log_features_are_scale_free_except_m0_and_centroid() -> None:
+    rng = np.random.default_rng(5)
+    x = _walk(rng, 60, 2)
+    spec = FeatureSpec(20, 5, ("invariants", "centroid"))
+    f1 = window_features(spec, window_sums(x, 20, 5))
+    f2 = window_features(spec, window_sums(2.0 * x, 20, 5))
+    assert f1.shape == (9, spec.width(2, 3)) == (9, 14)
+    # Per space: log m0 shifts by log 2, the three shape numbers stay, the centroid doubles.
+    for s in range(2):
+        block = slice(7 * s, 7 * s + 7)
+        a, b = f1[:, block], f2[:, block]
+        np.testing.assert_allclose(b[:, 0] - a[:, 0], np.log(2.0), atol=1e-9)
+        np.testing.assert_allclose(b[:, 1:4], a[:, 1:4], atol=1e-7)
+        np.testing.assert_allclose(b[:, 4:], 2.0 * a[:, 4:], atol=1e-9)
+
+
+def test_a_still_window_has_finite_features() -> None:
+    spec = FeatureSpec(10, 5)
+    f = window_features(spec, window_sums(np.ones((10, 1, 3)), 10, 5))
+    assert np.isfinite(f).all()
+
+
+def test_feature_spec_checks_and_round_trip() -> None:
+    spec = FeatureSpec(40, 10, ("centroid", "invariants"), "raw")
+    assert spec.blocks == ("invariants", "centroid")
+    assert FeatureSpec.from_dict(spec.to_dict()) == spec
+    for bad in (
+        {"window": 1, "hop": 1},
+        {"window": 4, "hop": 0},
+        {"window": 4, "hop": 1, "blocks": ("cost",)},
+        {"window": 4, "hop": 1, "scale": "sqrt"},
+        {"window": 4, "hop": 1, "rule": "simpson"},
+    ):
+        with pytest.raises(SpecError):
+            FeatureSpec(**bad)  # type: ignore[arg-type]
+
+
+def _clusters(rng: np.random.Generator) -> tuple[np.ndarray, list[str], list[str]]:
+    centres = {"a": np.zeros(4), "b": np.full(4, 5.0), "c": np.array([5.0, -5, 0, 0])}
+    x, y, g = [], [], []
+    for label, c in centres.items():
+        for trial in range(3):
+            pts = c + rng.normal(scale=0.5, size=(20, 4))
+            x.append(pts)
+            y += [label] * 20
+            g += [f"{label}{trial}"] * 20
+    return np.vstack(x), y, g
+
+
+def test_matcher_distances_equal_brute_force() -> None:
+    rng = np.random.default_rng(6)
+    x, y, g = _clusters(rng)
+    m = PrototypeMatcher().fit(x, y, g)
+    q = rng.normal(scale=3.0, size=(15, 4))
+    d = m.class_distances(q)
+    z = (x - x.mean(0)) / x.std(0)
+    zq = (q - x.mean(0)) / x.std(0)
+    for j, c in enumerate(m.classes_):
+        pts = z[np.array(y) == c]
+        want = np.sqrt(((zq[:, None, :] - pts[None]) ** 2).sum(-1)).min(1)
+        np.testing.assert_allclose(d[:, j], want, rtol=1e-5, atol=1e-5)  # float32 matching
+    match = m.match(q, reject=False)
+    np.testing.assert_array_equal(match.nearest, d.argmin(1))
+    sorted_d = np.sort(d, axis=1)
+    np.testing.assert_allclose(match.margins, sorted_d[:, 1] - sorted_d[:, 0])
+    assert match.top(0, 2)[0][0] == m.classes_[int(d[0].argmin())]
+
+
+def test_matcher_rejects_far_windows_and_keeps_near_ones() -> None:
+    rng = np.random.default_rng(7)
+    x, y, g = _clusters(rng)
+    m = PrototypeMatcher(rejection_k=3.0).fit(x, y, g)
+    near = m.match(np.array([[0.1, 0.0, -0.1, 0.0], [5.0, 5.1, 4.9, 5.0]]))
+    assert near.labels == ["a", "b"]
+    far = m.match(np.array([[40.0, -40.0, 40.0, -40.0]]))
+    assert far.labels == [UNKNOWN]
+    assert m.match(np.array([[40.0, -40.0, 40.0, -40.0]]), reject=False).labels[0] != UNKNOWN
+    # Thresholds come from other trials of the class: positive, and about the cluster's size.
+    assert np.all(m.thresholds_ > 0)
+    assert np.all(m.thresholds_ < 3.0)
+
+
+def test_matcher_round_trips_through_arrays() -> None:
+    rng = np.random.default_rng(8)
+    x, y, g = _clusters(rng)
+    m = PrototypeMatcher("max", 2.0).fit(x, y, g)
+    m2 = PrototypeMatcher.from_arrays(m.to_arrays(), normalization="max", rejection_k=2.0)
+    q = rng.normal(size=(9, 4))
+    np.testing.assert_array_equal(m.class_distances(q), m2.class_distances(q))
+    assert m2.classes_ == m.classes_
+    arrays = m.to_arrays()
+    arrays["thresholds"] = arrays["thresholds"][:1]
+    with pytest.raises(SpecError, match="inconsistent"):
+        PrototypeMatcher.from_arrays(arrays, normalization="max", rejection_k=2.0)
+
+
+def test_matcher_errors() -> None:
+    with pytest.raises(NotFittedError):
+        PrototypeMatcher().class_distances(np.zeros((1, 2)))
+    with pytest.raises(SpecError, match="normalization"):
+        PrototypeMatcher("l1")
+    with pytest.raises(SpecError, match="reserved"):
+        PrototypeMatcher().fit(np.zeros((2, 2)), ["a", UNKNOWN])
+    m = PrototypeMatcher().fit(np.eye(3), ["a", "b", "a"])
+    with pytest.raises(SpecError, match=r"\(n, 3\)"):
+        m.class_distances(np.zeros((1, 2)))
