@@ -15,10 +15,7 @@ $(BIN)/motiond: pyproject.toml
 	touch $@
 
 demo: $(BIN)/motiond
-	$(BIN)/motiond describe --jobs 2 --labels $(MOTIOND_DATA)/cmu/INDEX.tsv \
-	  $(MOTIOND_DATA)/cmu/35/35_01.amc $(MOTIOND_DATA)/cmu/16/16_15.amc $(MOTIOND_DATA)/cmu/02/02_01.amc \
-	  $(MOTIOND_DATA)/cmu/10/10_01.amc $(MOTIOND_DATA)/cmu/10/10_02.amc \
-	  $(MOTIOND_DATA)/cmu/64/64_01.amc $(MOTIOND_DATA)/cmu/64/64_02.amc
+	deploy/demo.sh $(BIN) $(MOTIOND_DATA) build/demo
 
 test: lint typecheck unit wheel-check
 

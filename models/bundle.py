@@ -99,7 +99,9 @@ def write_bundle(
     if clash:
         raise BundleError(f"manifest fields {sorted(clash)} are set by the bundle writer itself")
     if target.exists() and not overwrite:
-        raise BundleError(f"{target} exists; pass overwrite=True (--force) to replace it")
+        raise BundleError(
+            f"{target} exists; pass overwrite=True (motiond train --overwrite) to replace it"
+        )
     names = {_check_name(n): data for n, data in files.items()}
     record = {
         "format": BUNDLE_FORMAT,

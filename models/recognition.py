@@ -48,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from motiond.errors import NotFittedError, SpecError
 from motiond.models.invariants import (
     RULES,
+    _segment_terms,
     invariants_from_sums,
     scale_normalize,
     segment_moments,
@@ -298,7 +299,7 @@ class WindowAccumulator:
         W and the hop in frames: a slot completes a window at its frames
         ``W - 1, W - 1 + hop, ...`` (0-based, since open or reset).
     n_spaces, n_latent : int
-        L and Q.
+        L and Q (Q = 3: the invariants are those of 3-D curves).
     capacity : int
         Initial number of slots (grows by doubling).
     rule : str
@@ -318,7 +319,11 @@ class WindowAccumulator:
         self.window = _check_positive("window", window, 2)
         self.hop = _check_positive("hop", hop, 1)
         self.n_spaces = _check_positive("n_spaces", n_spaces, 1)
-        self.n_latent = _check_positive("n_latent", n_latent, 1)
+        if n_latent != 3:
+            raise SpecError(
+                f"n_latent must be 3 (the invariants are those of 3-D curves), got {n_latent!r}"
+            )
+        self.n_latent = 3
         if rule not in RULES:
             raise SpecError(f"rule must be one of {RULES}, got {rule!r}")
         self.rule = rule
@@ -416,22 +421,32 @@ class WindowAccumulator:
         """One frame for each of the distinct slots ``s``."""
         w = self.window
         k = self._count[s]
-        # Point k replaces point k - W in the ring (slot k % W).
-        p_idx = k % w
-        old_pt = np.where((k >= w)[:, None, None], self._pt_ring[s, p_idx], 0.0)
+        # Rings are indexed through flat (slot * length + position) views: one
+        # integer index per row is several times cheaper than two.
+        pt_ring = self._pt_ring.reshape(-1, self.n_spaces, self.n_latent)
+        seg_ring = self._seg_ring.reshape(-1, self.n_spaces, 10)
+        # Point k replaces point k - W in the ring (position k % W).
+        p_idx = s * w + k % w
+        old_pt = pt_ring[p_idx]
+        old_pt[k < w] = 0.0
         self._pt_sum[s] += x - old_pt
-        self._pt_ring[s, p_idx] = x
+        pt_ring[p_idx] = x
         # Segment k (points k-1 -> k) replaces segment k - (W-1), both at (k-1) % (W-1).
         has_prev = k >= 1
         if has_prev.any():
             sp = s[has_prev]
             kp = k[has_prev]
-            pair = np.stack([self._last[sp], x[has_prev]], axis=2)  # (n, L, 2, Q)
-            new_seg = segment_moments(pair, self.rule)[:, :, 0]
-            g_idx = (kp - 1) % (w - 1)
-            old_seg = np.where((kp >= w)[:, None, None], self._seg_ring[sp, g_idx], 0.0)
+            a = self._last[sp]
+            b = x[has_prev]
+            terms = _segment_terms(
+                a[..., 0], a[..., 1], a[..., 2], b[..., 0], b[..., 1], b[..., 2], self.rule
+            )
+            new_seg = np.stack(terms, axis=-1)  # (n, L, 10)
+            g_idx = sp * (w - 1) + (kp - 1) % (w - 1)
+            old_seg = seg_ring[g_idx]
+            old_seg[kp < w] = 0.0
             self._seg_sum[sp] += new_seg - old_seg
-            self._seg_ring[sp, g_idx] = new_seg
+            seg_ring[g_idx] = new_seg
         self._last[s] = x
         k1 = k + 1
         self._count[s] = k1
@@ -440,7 +455,7 @@ class WindowAccumulator:
             self._seg_sum[resync] = self._seg_ring[resync].sum(axis=1)
             self._pt_sum[resync] = self._pt_ring[resync].sum(axis=1)
         fin = np.flatnonzero((k1 >= w) & ((k1 - w) % self.hop == 0))
-        return fin, self._seg_sum[s[fin]].copy(), self._pt_sum[s[fin]].copy()
+        return fin, self._seg_sum[s[fin]], self._pt_sum[s[fin]]
 
 
 def occurrence_rank(s: IntArray) -> IntArray:

@@ -25,3 +25,34 @@ def cmu_dir() -> Path:
 def cmu_index(cmu_dir: Path) -> list[IndexRow]:
     """Rows of ``INDEX.tsv`` (skeleton rows included)."""
     return read_index(cmu_dir / "INDEX.tsv")
+
+
+#: Classes of the small test bundle: quick to fit, and easy to tell apart.
+TINY_CLASSES = ("walk", "golf", "sit")
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(cmu_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real bundle trained on three CMU classes with a small GPDM budget (a few seconds).
+
+    Its last trial of each class is held back (``tiny_held_out``) for tests that
+    need unseen frames.
+    """
+    from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
+
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=TINY_CLASSES)
+    held = {it.label: it for it in items}  # the last file of each class
+    train_items = [it for it in items if it not in held.values()]
+    out = tmp_path_factory.mktemp("bundle") / "tiny"
+    train_bundle(out, train_items, TrainConfig(gpdm_rounds=5, max_frames=150, n_jobs=1))
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_held_out(cmu_dir: Path) -> list[tuple[Path, str]]:
+    """(file, label) of the trials ``tiny_bundle`` did not train on, one per class."""
+    from motiond.trainer.train import find_labelled
+
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=TINY_CLASSES)
+    held = {it.label: it for it in items}
+    return [(it.path, it.label) for it in held.values()]

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -38,4 +39,23 @@ out = subprocess.run(
 )
 report = json.loads(out.stdout)
 assert [m["name"] for m in report["motions"]] == ["35_01", "64_01"], report
+
+# Train, inspect and evaluate a two-class bundle from the installed wheel.
+with tempfile.TemporaryDirectory() as tmp:
+    bundle = Path(tmp) / "b"
+    common = ["--data", str(cmu), "--labels", str(cmu / "INDEX.tsv"), "--classes", "golf,sit"]
+    subprocess.run(
+        [cli, "train", *common, "--out", str(bundle), "--rounds", "2", "--max-frames", "60"],
+        check=True,
+        capture_output=True,
+    )
+    out = subprocess.run(
+        [cli, "evaluate", "--model", str(bundle), *common, "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    assert json.loads(out.stdout)["windows"] > 0
+    for command in ("serve", "replay", "watch"):
+        subprocess.run([cli, command, "--help"], check=True, capture_output=True)
 print("wheel smoke test: ok")

@@ -1154,7 +1154,12 @@ class GPDM:
         The module docstring has the measured comparison.
     bc_inverse_width : float, optional
         Inverse width of the pose kernel; default the median heuristic
-        (:func:`median_inverse_width` of the centred training poses).
+        (:func:`median_inverse_width` of the centred training poses) times
+        ``bc_width_scale``.
+    bc_width_scale : float
+        Multiplier of the median heuristic when ``bc_inverse_width`` is not
+        given (< 1: a wider kernel, a smoother map that reaches further from
+        the training poses).
     bc_ridge : float
         Ridge of the kernel solves, relative to the pose kernel's unit
         diagonal: the back-constraint initialisation and, for a free GPDM,
@@ -1227,6 +1232,7 @@ class GPDM:
         warm_start: bool = False,
         back_constraint: bool = DEFAULT_BACK_CONSTRAINT,
         bc_inverse_width: float | None = None,
+        bc_width_scale: float = 1.0,
         bc_ridge: float = 1e-3,
     ) -> None:
         self.n_latent = n_latent
@@ -1247,6 +1253,7 @@ class GPDM:
         self.warm_start = warm_start
         self.back_constraint = back_constraint
         self.bc_inverse_width = bc_inverse_width
+        self.bc_width_scale = bc_width_scale
         self.bc_ridge = bc_ridge
 
     # ----------------------------------------------------------------- fitting
@@ -1265,6 +1272,8 @@ class GPDM:
             raise SpecError(
                 f"n_latent must be between 1 and min(N, D) = {min(n, d)}, got {self.n_latent}"
             )
+        if not (np.isfinite(self.bc_width_scale) and self.bc_width_scale > 0):
+            raise SpecError(f"bc_width_scale must be a number > 0, got {self.bc_width_scale}")
 
     def _initial_latents(self, yc: FloatArray) -> FloatArray:
         if self.init == "random":
@@ -1306,7 +1315,7 @@ class GPDM:
         gamma_bc = (
             float(self.bc_inverse_width)
             if self.bc_inverse_width is not None
-            else median_inverse_width(yc)
+            else median_inverse_width(yc) * float(self.bc_width_scale)
         )
         k_bc: FloatArray | None = None
         x_init = self._initial_latents(yc)

@@ -280,7 +280,7 @@ def save_projection(path: str | Path, model: onnx.ModelProto) -> Path:
     return p
 
 
-def load_session(path: str | Path, *, intra_op_threads: int = 1) -> ort.InferenceSession:
+def load_session(path: str | Path | bytes, *, intra_op_threads: int = 1) -> ort.InferenceSession:
     """An onnxruntime session for an exported projection, set up for the daemon.
 
     Sequential execution, one inter-op thread, ``intra_op_threads`` intra-op
@@ -290,7 +290,8 @@ def load_session(path: str | Path, *, intra_op_threads: int = 1) -> ort.Inferenc
 
     Parameters
     ----------
-    path : str or Path
+    path : str, Path or bytes
+        The graph's file, or its serialised bytes.
     intra_op_threads : int
 
     Returns
@@ -303,8 +304,9 @@ def load_session(path: str | Path, *, intra_op_threads: int = 1) -> ort.Inferenc
         The file is missing, not an ONNX model onnxruntime accepts, or not a
         motiond projection of format :data:`FORMAT_VERSION`.
     """
-    p = Path(path)
-    if not p.is_file():
+    source: str | bytes = path if isinstance(path, bytes) else str(path)
+    p = Path("<bytes>") if isinstance(path, bytes) else Path(path)
+    if not isinstance(path, bytes) and not p.is_file():
         raise BundleError(
             f"{p}: projection graph not found; expected the projection.onnx that "
             "trainer.onnx_export.save_projection writes; re-export the bundle"
@@ -317,7 +319,7 @@ def load_session(path: str | Path, *, intra_op_threads: int = 1) -> ort.Inferenc
     opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     try:
         session = ort.InferenceSession(
-            str(p), sess_options=opts, providers=["CPUExecutionProvider"]
+            source, sess_options=opts, providers=["CPUExecutionProvider"]
         )
     except Exception as exc:  # onnxruntime raises its own untyped pybind errors
         raise BundleError(

@@ -64,3 +64,86 @@ def plot_description(desc: Description, out_dir: str | Path) -> list[Path]:
     fig.savefig(heatmap, dpi=110)
     plt.close(fig)
     return [curves, heatmap]
+
+
+def plot_confusion(report: Any, out_dir: str | Path) -> Path:
+    """``evaluate --plot``: the confusion matrix of a :class:`~motiond.trainer.metrics.Report`.
+
+    Rows are true classes, columns predictions (the last one ``unknown``);
+    cells show counts, shaded by the row's fraction (recall on the diagonal).
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    counts = np.asarray(report.confusion, dtype=float)
+    rows = counts.sum(axis=1, keepdims=True)
+    frac = np.divide(counts, rows, out=np.zeros_like(counts), where=rows > 0)
+    labels = list(report.labels)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.7 * (len(labels) + 1), 1.0 + 0.6 * len(labels)))
+    ax.imshow(frac, cmap="Blues", vmin=0.0, vmax=1.0)
+    ax.set_xticks(range(len(labels) + 1), [*labels, report.unknown], rotation=45, ha="right")
+    ax.set_yticks(range(len(labels)), labels)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    for i in range(counts.shape[0]):
+        for j in range(counts.shape[1]):
+            if counts[i, j]:
+                colour = "white" if frac[i, j] > 0.6 else "black"
+                ax.text(j, i, f"{counts[i, j]:.0f}", ha="center", va="center", color=colour)
+    ax.set_title(f"accuracy {report.accuracy:.3f}, macro-F1 {report.macro_f1:.3f}")
+    fig.tight_layout()
+    path = out / "confusion.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_bundle(model: Any, bundle_dir: str | Path, out_dir: str | Path) -> list[Path]:
+    """``inspect --plot``: per latent space, its training latent curve and the prototypes.
+
+    One PNG per space (``space_<name>.png``): the GPDM's training latents
+    (3-D, grey) and, for each class, the latent centroids of its prototype
+    windows in that space (coloured points), when the descriptor has a
+    centroid block; otherwise a scatter of the first two invariant columns.
+    """
+    import numpy as np
+
+    from motiond.models.bundle import npz_to_arrays
+
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    latents = npz_to_arrays((Path(bundle_dir) / "latents.npz").read_bytes())
+    matcher = model.matcher
+    spec = model.spec
+    q = model.n_latent
+    per_space = spec.width(1, q)
+    protos = matcher.prototypes_ * matcher.scale_ + matcher.center_
+    cmap = plt.get_cmap("tab10")
+    paths = []
+    for i, space in enumerate(model.spaces):
+        fig = plt.figure(figsize=(6, 5))
+        ax = fig.add_subplot(projection="3d")
+        x = latents.get(f"latent_{i}")
+        if x is not None:
+            ax.plot(x[:, 0], x[:, 1], x[:, 2], color="0.7", lw=0.6, label=f"{space} training")
+        block = protos[:, i * per_space : (i + 1) * per_space]
+        if "centroid" in spec.blocks:
+            cen = block[:, per_space - q :]
+            for c, label in enumerate(matcher.classes_):
+                pts = cen[matcher.proto_class_ == c]
+                ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=4, color=cmap(c % 10), label=label)
+        else:
+            for c, label in enumerate(matcher.classes_):
+                pts = block[matcher.proto_class_ == c]
+                ax.scatter(pts[:, 0], pts[:, 1], np.zeros(len(pts)), s=4, color=cmap(c % 10))
+                ax.plot([], [], "o", color=cmap(c % 10), label=label)
+        ax.set_title(f"latent space {space}: training latents and prototype centroids")
+        ax.legend(fontsize=6, loc="upper left")
+        path = out / f"space_{space}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths

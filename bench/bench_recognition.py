@@ -1,0 +1,219 @@
+"""Benchmark: recognition accuracy on the subject-grouped folds, through the real code paths.
+
+For every fold of :func:`motiond.trainer.folds.subject_folds` (nine classes,
+``box`` left out as in the issue's evaluation):
+
+- :func:`motiond.trainer.train.train` fits a bundle on the fold's training files
+  (preprocessing, GPDMs, the ONNX graph, prototypes, thresholds), exactly as
+  ``motiond train`` does;
+- :func:`motiond.trainer.evaluate.evaluate` streams the fold's test files
+  through the daemon's pipeline, frame by frame, as ``motiond evaluate`` does.
+
+Class GPDMs are reused across folds when a class's training files are the
+same (``model_cache``): a class model depends only on its own trials, so the
+reuse changes no number and saves most of the fits. The paper's mode fits its
+shared GPDM on every fold.
+
+Printed: per fold the window accuracy of each mode; pooled over all folds
+the window accuracy, macro-F1, file accuracy (majority vote), rejection rate
+and per-window cost; subject folds (unseen person) and trial folds
+(single-subject classes) apart; the pooled confusion matrix of each mode.
+
+Run from the repository root::
+
+    .venv/bin/python bench/bench_recognition.py                    # both modes, ~20 min
+    .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100
+    .venv/bin/python bench/bench_recognition.py --no-rejection     # accuracy without 'unknown'
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from motiond.daemon.pipeline import PipelineSettings  # noqa: E402
+from motiond.data import data_root, read_index  # noqa: E402
+from motiond.trainer.evaluate import evaluate  # noqa: E402
+from motiond.trainer.folds import subject_folds  # noqa: E402
+from motiond.trainer.loader import load_motion  # noqa: E402
+from motiond.trainer.metrics import classification_report, file_accuracy  # noqa: E402
+from motiond.trainer.train import LabelledFile, TrainConfig, find_labelled, train  # noqa: E402
+
+CLASSES = ("walk", "run", "jump", "kick", "golf", "karate", "dance", "sit", "climb")
+
+
+@dataclass
+class Pooled:
+    y_true: list[str] = field(default_factory=list)
+    y_pred: list[str] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    windows: int = 0
+
+    def add(self, other: Pooled) -> None:
+        self.y_true += other.y_true
+        self.y_pred += other.y_pred
+        self.files += other.files
+        self.seconds += other.seconds
+        self.windows += other.windows
+
+
+def summary(p: Pooled) -> str:
+    if not p.y_true:
+        return "no windows"
+    rep = classification_report(p.y_true, p.y_pred, CLASSES)
+    facc, _ = file_accuracy(p.files, p.y_true, p.y_pred)
+    n_files = len(set(p.files))
+    return (
+        f"windows {rep.n:5d}  acc {rep.accuracy:.3f}  macro-F1 {rep.macro_f1:.3f}  "
+        f"files {facc:.3f} of {n_files}  rejected {rep.rejection_rate:.3f}  "
+        f"{1000 * p.seconds / max(p.windows, 1):.3f} ms/window"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=None, help="folder holding cmu/")
+    parser.add_argument("--modes", default="motiond,paper", help="comma-separated modes")
+    parser.add_argument("--rounds", type=int, default=30, help="GPDM rounds per fit")
+    parser.add_argument("--max-frames", type=int, default=400, help="GPDM frame budget")
+    parser.add_argument("--jobs", type=int, default=2, help="parallel GPDM fits")
+    parser.add_argument("--no-rejection", action="store_true", help="never predict unknown")
+    parser.add_argument("--folds", type=int, default=0, help="only the first N folds (0: all)")
+    parser.add_argument(
+        "--exclude-class",
+        action="append",
+        default=[],
+        metavar="X",
+        help="never train class X; its windows measure rejection (repeatable)",
+    )
+    parser.add_argument("--bc-width-scale", type=float, default=None, help="GPDM setting")
+    args = parser.parse_args(argv)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+
+    t_start = time.perf_counter()
+    cmu = (args.data or data_root()) / "cmu"
+    index = cmu / "INDEX.tsv"
+    rows = read_index(index)
+    folds = subject_folds(rows, classes=CLASSES)
+    if args.folds:
+        folds = folds[: args.folds]
+    items = {str(it.path.relative_to(cmu)): it for it in find_labelled(cmu, index, classes=CLASSES)}
+    motions = {it.path: load_motion(it.path) for it in items.values()}
+    print(
+        f"{len(items)} trials, {len(folds)} folds; modes {modes}; GPDM {args.rounds} rounds, "
+        f"{args.max_frames} frames; rejection {'off' if args.no_rejection else 'on'}",
+        flush=True,
+    )
+    caches: dict[str, dict] = {m: {} for m in modes}
+    excluded = set(args.exclude_class)
+    unseen = {m: [0, 0] for m in modes}  # windows of excluded classes, of which unknown
+    # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
+    margins: dict[str, list[tuple[bool, float, float, float]]] = {m: [] for m in modes}
+    pooled = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
+    # The same windows' nearest class before rejection (rejection off).
+    raw = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
+    print(f"{'fold':<22} {'kind':<7} {'test':>4} " + " ".join(f"{m:>8}" for m in modes))
+    for fold in folds:
+        train_items: list[LabelledFile] = [
+            items[f] for f in fold.train_files if items[f].label not in excluded
+        ]
+        test_items: list[LabelledFile] = [items[f] for f in fold.test_files]
+        accs = []
+        for mode in modes:
+            extra = {} if args.bc_width_scale is None else {"bc_width_scale": args.bc_width_scale}
+            cfg = TrainConfig(
+                mode=mode,
+                gpdm_rounds=args.rounds,
+                max_frames=args.max_frames,
+                n_jobs=args.jobs,
+                **extra,
+            )
+            trained = train(train_items, cfg, motions=motions, model_cache=caches[mode])
+            settings = PipelineSettings(
+                max_streams=len(test_items) + 1, rejection=not args.no_rejection
+            )
+            ev = evaluate(trained.model, test_items, settings=settings, motions=motions)
+            fold_pool = Pooled(seconds=ev.seconds, windows=ev.windows)
+            raw_pool = Pooled(seconds=ev.seconds, windows=ev.windows)
+            calib = trained.model.matcher.calibration_
+            classes = trained.model.classes
+            for it in test_items:
+                for p in ev.predictions[str(it.path)]:
+                    mean, std = calib[classes.index(p.raw_label)]
+                    margins[mode].append((it.label in excluded, p.distance, mean, std))
+                labels = [p.label for p in ev.predictions[str(it.path)]]
+                if it.label not in excluded:
+                    raw_labels = [p.raw_label for p in ev.predictions[str(it.path)]]
+                    raw_pool.y_true += [it.label] * len(raw_labels)
+                    raw_pool.y_pred += raw_labels
+                    raw_pool.files += [str(it.path)] * len(raw_labels)
+                if it.label in excluded:
+                    unseen[mode][0] += len(labels)
+                    unseen[mode][1] += sum(lab == "unknown" for lab in labels)
+                    continue
+                fold_pool.y_true += [it.label] * len(labels)
+                fold_pool.y_pred += labels
+                fold_pool.files += [str(it.path)] * len(labels)
+            pooled[mode]["all"].add(fold_pool)
+            pooled[mode][fold.kind].add(fold_pool)
+            raw[mode]["all"].add(raw_pool)
+            raw[mode][fold.kind].add(raw_pool)
+            n = len(fold_pool.y_true)
+            accs.append(
+                sum(a == b for a, b in zip(fold_pool.y_true, fold_pool.y_pred, strict=True))
+                / max(n, 1)
+            )
+        print(
+            f"{fold.name:<22} {fold.kind:<7} {len(test_items):>4} "
+            + " ".join(f"{a:>8.3f}" for a in accs),
+            flush=True,
+        )
+    print()
+    for mode in modes:
+        for kind in ("all", "subject", "trial"):
+            print(f"{mode:<8} {kind:<8} {summary(pooled[mode][kind])}")
+        for kind in ("all", "subject", "trial"):
+            print(f"{mode:<8} {kind:<8} {summary(raw[mode][kind])}  (rejection off)")
+    for mode in modes:
+        n, u = unseen[mode]
+        known = pooled[mode]["all"]
+        wrong = sum(p == "unknown" for p in known.y_pred) / max(len(known.y_pred), 1)
+        if excluded:
+            print(
+                f"{mode:<8} rejection: {u}/{n} windows of never-trained {sorted(excluded)} "
+                f"-> unknown ({u / max(n, 1):.3f}); known windows rejected {wrong:.3f}"
+            )
+        # Other thresholds from the same distances (mean + k std per class).
+        rows = margins[mode]
+        for k in (1.0, 2.0, 3.0, 4.0, 5.0):
+            out = [d > m + k * sd for _, d, m, sd in rows]
+            ex = [o for (e, *_), o in zip(rows, out, strict=True) if e]
+            kn = [o for (e, *_), o in zip(rows, out, strict=True) if not e]
+            u_rate, k_rate = sum(ex) / max(len(ex), 1), sum(kn) / max(len(kn), 1)
+            print(
+                f"{mode:<8} rejection_k {k:.0f}: known windows rejected {k_rate:.3f}"
+                + (f", never-trained -> unknown {u_rate:.3f}" if excluded else "")
+            )
+    for mode in modes:
+        p = pooled[mode]["all"]
+        print(f"\n{mode}: pooled over all folds")
+        print(classification_report(p.y_true, p.y_pred, CLASSES).format())
+        r = raw[mode]["all"]
+        print(f"\n{mode}: pooled over all folds, rejection off")
+        print(classification_report(r.y_true, r.y_pred, CLASSES).format())
+    print(f"\ntotal {time.perf_counter() - t_start:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,537 @@
+"""The streaming recogniser without sockets: decoded frame blocks in, predictions out.
+
+One :meth:`Pipeline.process` call takes every block that arrived together
+and runs the stages over all their streams at once:
+
+1. **admit**: per block, the stream's state (a slot) is found or created
+   (refused beyond ``max_streams``); sequence numbers are checked
+   (duplicates and older messages are dropped, a gap resets the stream's
+   windows); declared channels are mapped onto the model's order and a
+   declared rate opens a resampler.
+2. **preprocess**: all frames of all streams go through one
+   :class:`~motiond.models.multistream.MultiStreamPreprocessor` call.
+3. **project**: the completed feature frames of all streams are projected in
+   one onnxruntime call (chunked at ``batch_max_frames``).
+4. **window**: :class:`~motiond.models.recognition.WindowAccumulator` adds
+   each latent frame in O(1) and returns the windows completed.
+5. **classify**: descriptors of the completed windows, matched against the
+   prototypes in one product.
+6. **publish**: optional majority smoothing over a stream's last k windows,
+   ``every`` or ``change`` publishing, and :class:`Prediction` values.
+
+A rejected block never changes any stream's state: every check happens
+before anything is written. ``motiond evaluate`` and ``motiond replay``-
+driven tests use this class directly; ``motiond serve`` wraps it in sockets.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from motiond.daemon.events import ErrorEvent, Prediction
+from motiond.daemon.model import Model
+from motiond.daemon.protocol import (
+    CHANNELS_MISMATCH,
+    OUT_OF_ORDER,
+    RATE_UNSUPPORTED,
+    TOO_MANY_STREAMS,
+    WRONG_SIZE,
+    FrameBlock,
+)
+from motiond.errors import ConfigError, SpecError
+from motiond.models.multistream import MultiStreamPreprocessor
+from motiond.models.recognition import (
+    UNKNOWN,
+    WindowAccumulator,
+    WindowSums,
+    occurrence_rank,
+    window_features,
+    window_invariants,
+)
+from motiond.models.resample import StreamResampler
+
+IntArray = NDArray[np.intp]
+
+__all__ = ["MAX_STREAM_RATE", "MIN_STREAM_RATE", "BatchStats", "Pipeline", "PipelineSettings"]
+
+#: Stream frame rates accepted (Hz). Below the lower bound a 1 s window holds
+#: too few poses to describe; above the upper one the resampler's history per
+#: stream (its memory) grows past what a shared daemon should hold for a client.
+MIN_STREAM_RATE = 10.0
+MAX_STREAM_RATE = 1000.0
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """Processing settings (``motiond serve`` fills them from its config).
+
+    Attributes
+    ----------
+    window, hop : int or None
+        Window and hop in preprocessed frames; None: the bundle's.
+    smoothing : int
+        Publish the majority label of the last k windows (1: off).
+    publish_mode : str
+        ``"every"`` window, or only on ``"change"`` of the published label.
+    top_k : int
+        Classes listed in each prediction.
+    rejection : bool
+        Apply the bundle's per-class thresholds (``unknown`` beyond them).
+    max_streams : int
+        Streams held at once; new streams beyond it are refused.
+    stream_ttl : float
+        Seconds without a message after which a stream is evicted.
+    batch_max_frames : int
+        Most feature frames per onnxruntime call.
+    """
+
+    window: int | None = None
+    hop: int | None = None
+    smoothing: int = 1
+    publish_mode: str = "every"
+    top_k: int = 3
+    rejection: bool = True
+    max_streams: int = 10000
+    stream_ttl: float = 60.0
+    batch_max_frames: int = 4096
+
+    def __post_init__(self) -> None:
+        if self.publish_mode not in ("every", "change"):
+            raise ConfigError(
+                f"publish_mode must be 'every' or 'change', got {self.publish_mode!r}"
+            )
+        for name in ("smoothing", "top_k", "max_streams", "batch_max_frames"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.stream_ttl <= 0:
+            raise ConfigError(f"stream_ttl must be > 0 seconds, got {self.stream_ttl!r}")
+
+
+@dataclass
+class BatchStats:
+    """What one :meth:`Pipeline.process` call did (the server turns it into metrics).
+
+    Attributes
+    ----------
+    messages, frames : int
+        Blocks and raw frames accepted.
+    rejected : Counter of reason -> (messages, frames)
+    windows : int
+        Windows classified.
+    labels : Counter of published label -> count
+    gaps : int
+        Streams whose windows were reset by a sequence gap.
+    inference_seconds : list of float
+        Wall time of each onnxruntime call.
+    inference_frames : list of int
+        Frames of each onnxruntime call.
+    new_streams, refused_streams : int
+    """
+
+    messages: int = 0
+    frames: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    rejected_frames: Counter[str] = field(default_factory=Counter)
+    windows: int = 0
+    labels: Counter[str] = field(default_factory=Counter)
+    gaps: int = 0
+    inference_seconds: list[float] = field(default_factory=list)
+    inference_frames: list[int] = field(default_factory=list)
+    new_streams: int = 0
+    refused_streams: int = 0
+
+
+@dataclass
+class _Stream:
+    slot: int
+    next_seq: int
+    rate: float
+    columns: IntArray | None  # declared channel order -> model order; None: model order
+    width: int
+    t0: float  # producer time of the stream's (or the last reset's) first frame
+    n_raw: int = 0  # raw frames since t0
+    out_seq: int = 0
+    last_seen: float = 0.0
+    recent: deque[str] = field(default_factory=deque)
+    published: str | None = None
+
+
+class Pipeline:
+    """Many streams of raw frames in, window predictions out.
+
+    Parameters
+    ----------
+    model : Model
+    settings : PipelineSettings
+    clock : callable
+        Monotonic seconds (for the idle TTL); injectable for tests.
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        settings: PipelineSettings | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.model = model
+        self.settings = settings or PipelineSettings()
+        self.clock = clock
+        spec = model.spec
+        self.window = int(self.settings.window or spec.window)
+        self.hop = int(self.settings.hop or spec.hop)
+        if self.window != spec.window:
+            raise ConfigError(
+                f"the bundle's prototypes describe windows of {spec.window} frames; a window "
+                f"of {self.window} frames would compare unlike with like (retrain with that window)"
+            )
+        if self.hop < 1:
+            raise ConfigError(f"hop must be >= 1 frame, got {self.hop}")
+        self._prep = MultiStreamPreprocessor(model.preprocessor, normalize=False)
+        self._acc = WindowAccumulator(
+            self.window, self.hop, len(model.spaces), model.n_latent, rule=spec.rule
+        )
+        self._streams: dict[str, _Stream] = {}
+        self._free: list[int] = []
+        self._next_slot = 0
+        self._slot_stream: dict[int, str] = {}
+        # Preprocessed frames per slot since its stream started (window time spans).
+        self._n_out: IntArray = np.zeros(64, dtype=np.intp)
+
+    # ------------------------------------------------------------------ streams
+
+    @property
+    def n_streams(self) -> int:
+        """Streams currently held."""
+        return len(self._streams)
+
+    def stream_ids(self) -> list[str]:
+        """Ids of the streams currently held."""
+        return list(self._streams)
+
+    def width(self, stream: str) -> int:
+        """Values per frame expected from ``stream`` (for :func:`decode_ingest`)."""
+        st = self._streams.get(stream)
+        return st.width if st is not None else len(self.model.channels)
+
+    def _columns(self, block: FrameBlock) -> IntArray | None:
+        assert block.channels is not None
+        index = {c: i for i, c in enumerate(block.channels)}
+        missing = [c for c in self.model.channels if c not in index]
+        if missing:
+            raise _Reject(
+                CHANNELS_MISMATCH,
+                f"the stream's channels lack {len(missing)} of the model's channels "
+                f"(first: {missing[:3]}); send every channel listed in the bundle's manifest",
+            )
+        cols = np.array([index[c] for c in self.model.channels], dtype=np.intp)
+        if len(block.channels) == len(cols) and (cols == np.arange(len(cols))).all():
+            return None
+        return cols
+
+    def _open(self, stream: str, block: FrameBlock, now: float) -> _Stream:
+        if len(self._streams) >= self.settings.max_streams:
+            raise _Reject(
+                TOO_MANY_STREAMS,
+                f"the daemon holds {len(self._streams)} streams (max_streams); "
+                "stop idle producers or raise max_streams",
+            )
+        rate = float(block.rate) if block.rate is not None else self.model.input_rate
+        columns = self._columns(block) if block.channels is not None else None
+        self._check_rate(rate)
+        slot = self._free.pop() if self._free else self._take_slot()
+        self._prep.open(slot, rate)
+        self._acc.reset(slot)
+        self._n_out[slot] = 0
+        width = len(block.channels) if block.channels is not None else len(self.model.channels)
+        st = _Stream(slot, block.seq, rate, columns, width, block.time, last_seen=now)
+        self._streams[stream] = st
+        self._slot_stream[slot] = stream
+        return st
+
+    def _check_rate(self, rate: float) -> None:
+        if not MIN_STREAM_RATE <= rate <= MAX_STREAM_RATE:
+            raise _Reject(
+                RATE_UNSUPPORTED,
+                f"a stream rate of {rate:g} Hz is outside {MIN_STREAM_RATE:g}..{MAX_STREAM_RATE:g} "
+                f"Hz; send frames at a rate in that range (the model runs at {self.model.rate:g})",
+            )
+        try:
+            StreamResampler(rate, self.model.rate, 1)
+        except SpecError as exc:
+            raise _Reject(RATE_UNSUPPORTED, f"cannot resample {rate:g} Hz: {exc}") from exc
+
+    def _take_slot(self) -> int:
+        slot = self._next_slot
+        self._next_slot += 1
+        if slot >= self._n_out.shape[0]:
+            self._n_out = np.concatenate([self._n_out, np.zeros_like(self._n_out)])
+        return slot
+
+    def _restart(self, st: _Stream, block: FrameBlock) -> None:
+        """Forget a stream's windows (a gap, or a new declaration)."""
+        self._prep.close(st.slot)
+        self._prep.open(st.slot, st.rate)
+        self._acc.reset(st.slot)
+        st.t0, st.n_raw = block.time, 0
+        self._n_out[st.slot] = 0
+        st.recent.clear()
+
+    def close(self, stream: str) -> None:
+        """Drop a stream and free its slot."""
+        st = self._streams.pop(stream, None)
+        if st is not None:
+            self._prep.close(st.slot)
+            del self._slot_stream[st.slot]
+            self._free.append(st.slot)
+
+    def evict_idle(self, now: float | None = None) -> list[str]:
+        """Close streams idle for longer than ``stream_ttl``; return their ids."""
+        t = self.clock() if now is None else now
+        old = [s for s, st in self._streams.items() if t - st.last_seen > self.settings.stream_ttl]
+        for s in old:
+            self.close(s)
+        return old
+
+    # ------------------------------------------------------------------ batch
+
+    def _restarts(self, block: FrameBlock) -> bool:
+        """Whether admitting ``block`` would start its (existing) stream over."""
+        st = self._streams.get(block.stream)
+        if st is None or block.seq < st.next_seq:
+            return False
+        new_rate = block.rate is not None and float(block.rate) != st.rate
+        new_width = block.channels is not None and len(block.channels) != st.width
+        return block.seq > st.next_seq or new_rate or new_width
+
+    def _admit(
+        self, block: FrameBlock, now: float, stats: BatchStats
+    ) -> tuple[_Stream, NDArray[np.floating[Any]]]:
+        """Checks that may reject the block, then its state changes; returns its frames."""
+        st = self._streams.get(block.stream)
+        frames = block.frames
+        declared = len(block.channels) if block.channels is not None else None
+        expected = declared or (st.width if st is not None else len(self.model.channels))
+        if frames.ndim != 2 or frames.shape[1] != expected:
+            raise _Reject(
+                WRONG_SIZE,
+                f"frames have shape {frames.shape}; this stream's frames have {expected} values",
+            )
+        if st is None:
+            st = self._open(block.stream, block, now)
+            stats.new_streams += 1
+        else:
+            if block.seq < st.next_seq:
+                raise _Reject(
+                    OUT_OF_ORDER,
+                    f"sequence number {block.seq} is below the next expected {st.next_seq} "
+                    "(duplicate or reordered message); dropped",
+                )
+            new_cols = self._columns(block) if block.channels is not None else st.columns
+            new_rate = st.rate
+            if block.rate is not None and float(block.rate) != st.rate:
+                new_rate = float(block.rate)
+                self._check_rate(new_rate)
+            restart = self._restarts(block)
+            stats.gaps += int(block.seq > st.next_seq)
+            st.columns = new_cols
+            st.width = expected
+            st.rate = new_rate
+            if restart:
+                self._restart(st, block)
+        st.next_seq = block.seq + 1
+        st.last_seen = now
+        if st.columns is not None:
+            frames = frames[:, st.columns]
+        return st, frames
+
+    def process(
+        self, blocks: Sequence[FrameBlock], now: float | None = None
+    ) -> tuple[list[Prediction], list[ErrorEvent], BatchStats]:
+        """Run every stage over the blocks that arrived together.
+
+        A block that starts its stream over (a sequence gap, a new rate or
+        channel count) first completes the frames its stream already has in
+        this call, so a call gives what one call per block would.
+
+        Parameters
+        ----------
+        blocks : sequence of FrameBlock
+            Decoded messages, in arrival order.
+        now : float, optional
+            Monotonic time of arrival (default: the clock).
+
+        Returns
+        -------
+        predictions : list of Prediction
+            In order of completion.
+        errors : list of ErrorEvent
+            One per rejected block.
+        stats : BatchStats
+        """
+        t = self.clock() if now is None else now
+        stats = BatchStats()
+        errors: list[ErrorEvent] = []
+        preds: list[Prediction] = []
+        slot_parts: list[int] = []
+        counts: list[int] = []
+        frame_parts: list[NDArray[np.floating[Any]]] = []
+        pending: set[str] = set()
+        for block in blocks:
+            if block.stream in pending and self._restarts(block):
+                preds += self._run(slot_parts, counts, frame_parts, stats)
+                slot_parts, counts, frame_parts, pending = [], [], [], set()
+            try:
+                st, frames = self._admit(block, t, stats)
+            except _Reject as rej:
+                stats.rejected[rej.reason] += 1
+                stats.rejected_frames[rej.reason] += int(block.frames.shape[0])
+                if rej.reason == TOO_MANY_STREAMS:
+                    stats.refused_streams += 1
+                errors.append(ErrorEvent(block.stream, rej.reason, rej.detail, block.seq))
+                continue
+            stats.messages += 1
+            stats.frames += frames.shape[0]
+            st.n_raw += frames.shape[0]
+            slot_parts.append(st.slot)
+            counts.append(frames.shape[0])
+            frame_parts.append(frames)
+            pending.add(block.stream)
+        preds += self._run(slot_parts, counts, frame_parts, stats)
+        return preds, errors, stats
+
+    def _run(
+        self,
+        slot_parts: list[int],
+        counts: list[int],
+        frame_parts: list[NDArray[np.floating[Any]]],
+        stats: BatchStats,
+    ) -> list[Prediction]:
+        """Preprocess, project, window and classify admitted frames of many streams."""
+        if not frame_parts:
+            return []
+        # One array per batch, not per message: single-frame messages make
+        # per-block numpy calls the dominant cost.
+        slots = np.repeat(np.array(slot_parts, dtype=np.intp), counts)
+        raw = np.concatenate(frame_parts).astype(np.float64, copy=False)
+        out_slots, feats = self._prep.update(slots, raw)
+        if out_slots.size == 0:
+            return []
+        latents = self._project(feats, stats)
+        # Each output row's frame index within its stream (for the window's time span).
+        rank = occurrence_rank(out_slots)
+        index = self._n_out[out_slots] + rank
+        np.add.at(self._n_out, out_slots, 1)
+        rows, sums = self._acc.update(out_slots, latents)
+        return self._classify(out_slots[rows], index[rows], sums, stats)
+
+    def _classify(
+        self, slots: IntArray, ends: IntArray, sums: WindowSums, stats: BatchStats
+    ) -> list[Prediction]:
+        """Predictions of completed windows (their ``slots`` and stream frame indices ``ends``)."""
+        if slots.size == 0:
+            return []
+        desc = window_features(self.model.spec, sums)
+        match = self.model.matcher.match(desc, reject=self.settings.rejection)
+        inv = window_invariants(sums)
+        stats.windows += int(slots.size)
+        preds: list[Prediction] = []
+        rate = self.model.rate
+        for i, (slot, end) in enumerate(zip(slots.tolist(), ends.tolist(), strict=True)):
+            stream = self._slot_stream[slot]
+            st = self._streams[stream]
+            nearest = int(match.nearest[i])
+            raw_label = self.model.classes[nearest]
+            label = self._smooth(st, match.labels[i])
+            if self.settings.publish_mode == "change" and label == st.published:
+                continue
+            st.published = label
+            m0, m1, m2, m3 = (float(v) for v in inv[i, self._space_of(raw_label)])
+            preds.append(
+                Prediction(
+                    stream=stream,
+                    seq=st.out_seq,
+                    time_start=st.t0 + (end - self.window + 1) / rate,
+                    time_end=st.t0 + end / rate,
+                    label=label,
+                    raw_label=raw_label,
+                    distance=float(match.distances[i, nearest]),
+                    margin=float(match.margins[i]),
+                    top=tuple(match.top(i, self.settings.top_k)),
+                    invariants=(m0, m1, m2, m3),
+                    frames=end + 1,
+                )
+            )
+            st.out_seq += 1
+            stats.labels[label] += 1
+        return preds
+
+    def _space_of(self, label: str) -> int:
+        spaces = self.model.spaces
+        return spaces.index(label) if label in spaces else 0
+
+    def _smooth(self, st: _Stream, label: str) -> str:
+        k = self.settings.smoothing
+        if k <= 1:
+            return label
+        st.recent.append(label)
+        while len(st.recent) > k:
+            st.recent.popleft()
+        counts = Counter(st.recent)
+        best = max(counts.values())
+        # Hysteresis: the published label stays while it ties for the majority.
+        if st.published is not None and counts.get(st.published, 0) == best:
+            return st.published
+        for lab in reversed(st.recent):
+            if counts[lab] == best:
+                return lab
+        return UNKNOWN
+
+    def _project(self, feats: NDArray[np.float64], stats: BatchStats) -> NDArray[np.float64]:
+        step = self.settings.batch_max_frames
+        parts = []
+        for i in range(0, feats.shape[0], step):
+            chunk = feats[i : i + step]
+            t0 = time.perf_counter()
+            parts.append(self.model.project(chunk))
+            stats.inference_seconds.append(time.perf_counter() - t0)
+            stats.inference_frames.append(int(chunk.shape[0]))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def flush(self, stream: str) -> tuple[list[Prediction], BatchStats]:
+        """End a stream: its resampler's last frames, their windows; then close it.
+
+        This is what a batch run over a whole file needs at its end
+        (``motiond evaluate``); a live stream just stops.
+        """
+        stats = BatchStats()
+        st = self._streams.get(stream)
+        if st is None:
+            return [], stats
+        tail = self._prep.flush(st.slot)
+        preds: list[Prediction] = []
+        if tail.shape[0]:
+            latents = self._project(tail, stats)
+            slots = np.full(tail.shape[0], st.slot, dtype=np.intp)
+            ends = self._n_out[st.slot] + np.arange(tail.shape[0], dtype=np.intp)
+            self._n_out[st.slot] += tail.shape[0]
+            rows, sums = self._acc.update(slots, latents)
+            preds = self._classify(slots[rows], ends[rows], sums, stats)
+        self.close(stream)
+        return preds, stats
+
+
+class _Reject(Exception):
+    """A block refused by the pipeline's own checks (reason is a protocol reason)."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail

@@ -1,0 +1,265 @@
+"""``motiond replay``: send motion files to a daemon as live skeleton streams.
+
+Stream i replays file ``i % len(files)`` over one PUSH socket connected to the
+daemon's ingest endpoint. Each stream's first message declares its channels
+and frame rate; every message carries ``frames_per_message`` frames (the last
+of a file may carry fewer). With ``rate="realtime"`` each message leaves when
+its last frame would have been captured, on one monotonic schedule for all
+streams (staggered across one message period so they do not arrive in
+bursts); ``rate="max"`` sends as fast as PUSH accepts. Timestamps ``t`` are
+the frames' capture times in the producer's wall clock either way.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import zmq
+from numpy.typing import NDArray
+
+from motiond.daemon.protocol import check_stream_id, encode_ingest
+from motiond.daemon.security import CurveClient, apply_client
+from motiond.errors import ConfigError, FrameError, MotiondError
+from motiond.models.motion import Motion
+
+__all__ = ["RATES", "DeliveryError", "ReplayStats", "format_stats", "replay"]
+
+#: Pacing modes.
+RATES: Final = ("realtime", "max")
+
+
+class DeliveryError(MotiondError, TimeoutError):
+    """The daemon took no message for too long (not running, wrong address, or stuck)."""
+
+
+@dataclass(frozen=True)
+class ReplayStats:
+    """What a replay sent.
+
+    Attributes
+    ----------
+    streams, messages, frames : int
+        Streams replayed, messages and frames sent.
+    seconds : float
+        From the first send to the last.
+    interrupted : bool
+        Whether Ctrl-C (or ``stop``) ended it early.
+    """
+
+    streams: int
+    messages: int
+    frames: int
+    seconds: float
+    interrupted: bool = False
+
+    @property
+    def frames_per_second(self) -> float:
+        """Frames sent per second of replay."""
+        return self.frames / self.seconds if self.seconds > 0 else math.inf
+
+
+def format_stats(stats: ReplayStats) -> str:
+    """The one-line summary ``motiond replay`` prints."""
+    rate = f"{stats.frames_per_second:.0f}" if math.isfinite(stats.frames_per_second) else "inf"
+    end = " (interrupted)" if stats.interrupted else ""
+    return (
+        f"replay: {stats.streams} streams, {stats.messages} messages, {stats.frames} frames "
+        f"in {stats.seconds:.2f} s ({rate} frames/s){end}"
+    )
+
+
+@dataclass
+class _Stream:
+    id: str
+    frames: NDArray[np.float32]
+    channels: tuple[str, ...]
+    rate: float
+    offset: float  # seconds after the start at which this stream's first frame is captured
+    pos: int = 0  # next frame of the file
+    sent: int = 0  # frames sent so far (across loops): the time axis
+    seq: int = 0
+
+
+def _motion(source: str | Path | Motion) -> Motion:
+    if isinstance(source, Motion):
+        return source
+    from motiond.trainer.loader import load_motion
+
+    return load_motion(source)
+
+
+def _send(sock: zmq.Socket[Any], data: bytes, to: str, timeout: float) -> None:
+    try:
+        sock.send(data, zmq.NOBLOCK)
+        return
+    except zmq.Again:
+        pass
+    # PUSH blocks when the peer's queue is full: wait, but not forever.
+    if not sock.poll(int(timeout * 1000), zmq.POLLOUT):
+        raise DeliveryError(
+            f"no receiver at {to} took a message for {timeout:g} s: is `motiond serve` running "
+            "with ingest_bind at that address, and are the CURVE keys right?"
+        )
+    sock.send(data, zmq.NOBLOCK)
+
+
+def replay(
+    sources: Sequence[str | Path | Motion],
+    to: str,
+    *,
+    streams: int = 1,
+    rate: str = "realtime",
+    frames_per_message: int = 1,
+    stream_prefix: str = "replay-",
+    loop: bool = False,
+    duration: float | None = None,
+    curve: CurveClient | None = None,
+    send_timeout: float = 10.0,
+    context: zmq.Context[Any] | None = None,
+    stop: threading.Event | None = None,
+) -> ReplayStats:
+    """Replay motion files as ``streams`` live streams to the ZeroMQ endpoint ``to``.
+
+    Parameters
+    ----------
+    sources : sequence of paths or Motion
+        Motion files (any format of ``load_motion``) or motions.
+    to : str
+        The daemon's ingest endpoint (``tcp://127.0.0.1:5555``).
+    streams : int
+        Number of streams; stream i replays ``sources[i % len(sources)]``.
+    rate : {"realtime", "max"}
+        Pace of the files' frame rates, or as fast as PUSH accepts.
+    frames_per_message : int
+        K, frames per message.
+    stream_prefix : str
+        Stream ids are ``f"{stream_prefix}{i}"``.
+    loop : bool
+        Start each file over at its end, until ``duration``, ``stop`` or Ctrl-C.
+    duration : float, optional
+        Stop after this many seconds.
+    curve : CurveClient, optional
+        Keys for a daemon that runs CURVE.
+    send_timeout : float
+        Give up when the daemon takes no message for this many seconds.
+    context : zmq.Context, optional
+        Default: a new one, terminated at the end.
+    stop : threading.Event, optional
+        Set it to end the replay early.
+
+    Returns
+    -------
+    ReplayStats
+
+    Raises
+    ------
+    ConfigError
+        For bad arguments (no files, a stream prefix that makes invalid ids).
+    DeliveryError
+        If the daemon takes no message for ``send_timeout`` seconds.
+    """
+    if not sources:
+        raise ConfigError("replay needs at least one motion file")
+    if rate not in RATES:
+        raise ConfigError(f"rate must be one of {RATES}, got {rate!r}")
+    if streams < 1 or frames_per_message < 1:
+        raise ConfigError(
+            f"streams and frames per message must be >= 1, got {streams} and {frames_per_message}"
+        )
+    try:
+        ids = [check_stream_id(f"{stream_prefix}{i}") for i in range(streams)]
+    except FrameError as err:
+        raise ConfigError(f"stream prefix {stream_prefix!r}: {err.detail}") from None
+    motions = [_motion(s) for s in sources]
+    arrays = [np.ascontiguousarray(m.frames, dtype=np.float32) for m in motions]
+    state = []
+    for i, stream_id in enumerate(ids):
+        j = i % len(motions)
+        period = frames_per_message / motions[j].frame_rate
+        state.append(
+            _Stream(
+                id=stream_id,
+                frames=arrays[j],
+                channels=motions[j].channels,
+                rate=motions[j].frame_rate,
+                offset=period * i / streams,
+            )
+        )
+
+    ctx = context or zmq.Context()
+    sock = ctx.socket(zmq.PUSH)
+    sock.linger = int(send_timeout * 1000)  # deliver what is queued, within the timeout
+    if curve is not None:
+        apply_client(sock, curve.server_public, curve.client_public, curve.client_secret)
+    sock.connect(to)
+    messages = frames = 0
+    interrupted = False
+    wall0 = time.time()
+    mono0 = time.monotonic()
+    # (due time after start, stream index): the schedule of every stream's next message.
+    due = [
+        (s.offset + (min(frames_per_message, len(s.frames)) - 1) / s.rate, i)
+        for i, s in enumerate(state)
+    ]
+    heapq.heapify(due)
+    last_send = mono0
+    try:
+        while due:
+            if stop is not None and stop.is_set():
+                interrupted = True
+                break
+            at, i = heapq.heappop(due)
+            if duration is not None and at > duration:
+                break
+            s = state[i]
+            if rate == "realtime":
+                wait = mono0 + at - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+            block = s.frames[s.pos : s.pos + frames_per_message]
+            first = s.seq == 0
+            data = encode_ingest(
+                s.id,
+                s.seq,
+                wall0 + s.offset + s.sent / s.rate,
+                block,
+                channels=s.channels if first else None,
+                rate=s.rate if first else None,
+            )
+            _send(sock, data, to, send_timeout)
+            last_send = time.monotonic()
+            messages += 1
+            frames += len(block)
+            s.seq += 1
+            s.sent += len(block)
+            s.pos += len(block)
+            if s.pos >= len(s.frames):
+                if not loop:
+                    continue
+                s.pos = 0
+            k = min(frames_per_message, len(s.frames) - s.pos)
+            heapq.heappush(due, (s.offset + (s.sent + k - 1) / s.rate, i))
+    except KeyboardInterrupt:
+        interrupted = True
+    except DeliveryError:
+        sock.linger = 0  # nobody takes the queue: do not wait for it
+        raise
+    finally:
+        sock.close()
+        if context is None:
+            ctx.term()
+    return ReplayStats(
+        streams=streams,
+        messages=messages,
+        frames=frames,
+        seconds=last_send - mono0,
+        interrupted=interrupted,
+    )

@@ -1,0 +1,256 @@
+"""The socket-free streaming pipeline: streaming equals batch, isolation of streams, bad input."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motiond.daemon.model import Model, load_model
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.protocol import (
+    CHANNELS_MISMATCH,
+    OUT_OF_ORDER,
+    RATE_UNSUPPORTED,
+    TOO_MANY_STREAMS,
+    FrameBlock,
+)
+from motiond.errors import ConfigError
+from motiond.models.motion import Motion
+from motiond.models.recognition import window_features, window_sums
+from motiond.trainer.loader import load_motion
+
+pytestmark = pytest.mark.data
+
+
+@pytest.fixture(scope="module")
+def model(tiny_bundle: Path) -> Model:
+    return load_model(tiny_bundle)
+
+
+@pytest.fixture(scope="module")
+def motions(tiny_held_out: list[tuple[Path, str]]) -> dict[str, Motion]:
+    return {label: load_motion(path) for path, label in tiny_held_out}
+
+
+def _model_frames(model: Model, motion: Motion) -> np.ndarray:
+    cols = [motion.channels.index(c) for c in model.channels]
+    return motion.frames[:, cols].astype(np.float32)
+
+
+def _feed(pipe: Pipeline, stream: str, frames: np.ndarray, chunk: int = 1, **declare: object):
+    """Send frames in chunks; return the predictions (the stream is flushed at its end)."""
+    out = []
+    for seq, i in enumerate(range(0, len(frames), chunk)):
+        extra = declare if seq == 0 else {}
+        block = FrameBlock(
+            stream,
+            seq,
+            i / 120.0,
+            frames[i : i + chunk],
+            extra.get("channels"),  # type: ignore[arg-type]
+            extra.get("rate"),  # type: ignore[arg-type]
+        )
+        preds, errors, _ = pipe.process([block])
+        assert errors == []
+        out += preds
+    tail, _ = pipe.flush(stream)
+    return out + tail
+
+
+def test_streaming_equals_batch_descriptors(model: Model, motions: dict[str, Motion]) -> None:
+    motion = motions["walk"]
+    preds = _feed(Pipeline(model), "s", _model_frames(model, motion))
+    # The batch path: the whole file's features, projected at once, windows from prefix sums.
+    feats = model.preprocessor.features(motion)
+    sums = window_sums(model.project(feats), model.spec.window, model.spec.hop)
+    match = model.matcher.match(window_features(model.spec, sums))
+    assert len(preds) == len(match.labels) > 5
+    assert [p.label for p in preds] == match.labels
+    dist = [p.distance for p in preds]
+    np.testing.assert_allclose(
+        dist, match.distances[np.arange(len(dist)), match.nearest], rtol=1e-4
+    )
+    assert [p.seq for p in preds] == list(range(len(preds)))
+    # Window j ends at preprocessed frame W-1 + j*hop, i.e. at (W-1 + j*hop)/40 s.
+    np.testing.assert_allclose(
+        [p.time_end for p in preds], (39 + 10 * np.arange(len(preds))) / 40.0, atol=1e-9
+    )
+    assert all(p.time_end - p.time_start == pytest.approx(39 / 40.0) for p in preds)
+
+
+def test_chunking_and_interleaving_do_not_change_a_stream(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    alone = _feed(Pipeline(model), "w", walk)
+    chunked = _feed(Pipeline(model), "w", walk, chunk=32)
+    assert [p.label for p in chunked] == [p.label for p in alone]
+    np.testing.assert_allclose(
+        [p.distance for p in chunked], [p.distance for p in alone], rtol=1e-5
+    )
+    # Interleaved with two other streams, one frame of each per call.
+    pipe = Pipeline(model)
+    others = {k: _model_frames(model, m) for k, m in motions.items() if k != "walk"}
+    got = []
+    for t in range(len(walk)):
+        blocks = [FrameBlock("w", t, t / 120, walk[t : t + 1], None, None)]
+        blocks += [
+            FrameBlock(k, t, t / 120, f[t : t + 1], None, None)
+            for k, f in others.items()
+            if t < len(f)
+        ]
+        preds, errors, _ = pipe.process(blocks)
+        assert errors == []
+        got += [p for p in preds if p.stream == "w"]
+    got += pipe.flush("w")[0]
+    assert [p.label for p in got] == [p.label for p in alone]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in alone], rtol=1e-5)
+
+
+def test_declared_channels_are_mapped(model: Model, motions: dict[str, Motion]) -> None:
+    motion = motions["golf"]
+    ref = _feed(Pipeline(model), "g", _model_frames(model, motion))
+    full = motion.frames.astype(np.float32)  # all 62 channels in file order
+    got = _feed(Pipeline(model), "g", full, channels=tuple(motion.channels), rate=120.0)
+    assert [p.label for p in got] == [p.label for p in ref]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in ref], rtol=1e-5)
+
+
+def test_bad_blocks_are_rejected_without_touching_any_stream(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    sit = _model_frames(model, motions["sit"])
+    clean = _feed(Pipeline(model), "s", sit)
+    pipe = Pipeline(model, PipelineSettings(max_streams=1))
+    got, reasons = [], []
+    for t in range(len(sit)):
+        blocks = [FrameBlock("s", t, t / 120, sit[t : t + 1], None, None)]
+        if t == 50:
+            blocks.append(FrameBlock("s", t, t / 120, sit[:1] * 0, None, None))  # duplicate seq
+            blocks.append(FrameBlock("s", 3, 0.0, sit[:1], None, None))  # old seq
+            blocks.append(FrameBlock("other", 0, 0.0, sit[:1], None, None))  # beyond max_streams
+        preds, errors, _stats = pipe.process(blocks)
+        reasons += [e.reason for e in errors]
+        got += preds
+    got += pipe.flush("s")[0]
+    assert reasons == [OUT_OF_ORDER, OUT_OF_ORDER, TOO_MANY_STREAMS]
+    assert [p.label for p in got] == [p.label for p in clean]
+    assert [p.distance for p in got] == [p.distance for p in clean]
+
+
+def test_channel_and_rate_errors(model: Model) -> None:
+    pipe = Pipeline(model)
+    names = ("a",) * 3
+    _, errors, _ = pipe.process(
+        [FrameBlock("x", 0, 0.0, np.zeros((1, 3), np.float32), names, None)]
+    )
+    assert [e.reason for e in errors] == [CHANNELS_MISMATCH]
+    assert pipe.n_streams == 0
+    d = len(model.channels)
+    block = FrameBlock("y", 0, 0.0, np.zeros((1, d), np.float32), None, 1e-9)
+    _, errors, _ = pipe.process([block])
+    assert [e.reason for e in errors] == [RATE_UNSUPPORTED]
+    assert pipe.n_streams == 0
+
+
+def test_a_gap_restarts_the_window(model: Model, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    pipe = Pipeline(model)
+    first, _, _ = pipe.process([FrameBlock("w", 0, 0.0, walk[:200], None, None)])
+    assert first  # 200 raw frames (1.7 s) complete windows
+    # seq 5 after seq 0: a gap; the stream starts over at the new timestamp.
+    preds, errors, stats = pipe.process([FrameBlock("w", 5, 10.0, walk[:200], None, None)])
+    assert errors == []
+    assert stats.gaps == 1
+    assert len(preds) == len(first)
+    assert preds[0].time_start == pytest.approx(10.0)
+    assert [p.label for p in preds] == [p.label for p in first]
+
+
+def test_idle_streams_are_evicted(model: Model) -> None:
+    clock = [0.0]
+    pipe = Pipeline(model, PipelineSettings(stream_ttl=5.0), clock=lambda: clock[0])
+    d = len(model.channels)
+    pipe.process([FrameBlock("a", 0, 0.0, np.zeros((1, d), np.float32), None, None)])
+    clock[0] = 3.0
+    pipe.process([FrameBlock("b", 0, 0.0, np.zeros((1, d), np.float32), None, None)])
+    clock[0] = 6.0
+    assert pipe.evict_idle() == ["a"]
+    assert pipe.stream_ids() == ["b"]
+
+
+def test_smoothing_and_publish_on_change(model: Model, motions: dict[str, Motion]) -> None:
+    frames = np.concatenate(
+        [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
+    )
+    every = _feed(Pipeline(model), "x", frames)
+    changes = _feed(Pipeline(model, PipelineSettings(publish_mode="change")), "x", frames)
+    labels = [p.label for p in every]
+    runs = [lab for i, lab in enumerate(labels) if i == 0 or lab != labels[i - 1]]
+    assert [p.label for p in changes] == runs
+    assert [p.seq for p in changes] == list(range(len(changes)))
+    smooth = _feed(Pipeline(model, PipelineSettings(smoothing=5)), "x", frames)
+    flips = sum(a.label != b.label for a, b in itertools.pairwise(smooth))
+    raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
+    assert flips <= raw_flips
+    assert smooth[-1].label == "sit"
+
+
+def test_window_must_match_the_bundle(model: Model) -> None:
+    with pytest.raises(ConfigError, match="retrain"):
+        Pipeline(model, PipelineSettings(window=20))
+    with pytest.raises(ConfigError, match="publish_mode"):
+        PipelineSettings(publish_mode="sometimes")
+
+
+def test_a_gap_inside_one_call_equals_separate_calls(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    blocks = [FrameBlock("w", i, i / 120, walk[i : i + 1], None, None) for i in range(150)]
+    blocks += [
+        FrameBlock("w", 160 + i, 2.0 + i / 120, walk[i : i + 1], None, None) for i in range(150)
+    ]
+    one, errors, stats = Pipeline(model).process(blocks)
+    assert errors == []
+    assert stats.gaps == 1
+    split = Pipeline(model)
+    two = split.process(blocks[:150])[0] + split.process(blocks[150:])[0]
+    assert [(p.frames, p.time_end, p.label) for p in one] == [
+        (p.frames, p.time_end, p.label) for p in two
+    ]
+    assert one[-1].time_start >= 2.0
+
+
+def test_frames_of_the_wrong_width_are_rejected(model: Model) -> None:
+    from motiond.daemon.protocol import WRONG_SIZE
+
+    pipe = Pipeline(model)
+    d = len(model.channels)
+    _, errors, _ = pipe.process(
+        [FrameBlock("a", 0, 0.0, np.zeros((1, d - 1), np.float32), None, None)]
+    )
+    assert [e.reason for e in errors] == [WRONG_SIZE]
+    assert pipe.n_streams == 0
+
+
+def test_input_far_from_every_class_is_unknown(model: Model) -> None:
+    rng = np.random.default_rng(0)
+    d = len(model.channels)
+    for name, frames in {
+        "zeros": np.zeros((400, d), np.float32),
+        "noise": rng.normal(scale=30.0, size=(400, d)).astype(np.float32),
+    }.items():
+        pipe = Pipeline(model)
+        preds, errors, _ = pipe.process([FrameBlock(name, 0, 0.0, frames, None, None)])
+        preds += pipe.flush(name)[0]
+        assert errors == []
+        assert len(preds) > 5
+        assert {p.label for p in preds} == {"unknown"}, name
+        assert all(p.raw_label in model.classes for p in preds)
+        off = Pipeline(model, PipelineSettings(rejection=False))
+        kept = off.process([FrameBlock(name, 0, 0.0, frames, None, None)])[0]
+        assert "unknown" not in {p.label for p in kept}

@@ -1,0 +1,196 @@
+"""``motiond train``: data discovery, settings, the bundle and its parity contracts."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motiond.daemon.model import load_model
+from motiond.errors import BundleError, ConfigError
+from motiond.models.recognition import window_features, window_sums
+from motiond.trainer.evaluate import evaluate
+from motiond.trainer.loader import load_motion
+from motiond.trainer.train import (
+    LabelledFile,
+    TrainConfig,
+    find_labelled,
+    train,
+    train_bundle,
+)
+
+pytestmark = pytest.mark.data
+
+QUICK = TrainConfig(gpdm_rounds=3, max_frames=100)
+
+
+def test_labels_table_skips_skeletons_and_filters_classes(cmu_dir: Path) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "walk"])
+    assert {it.label for it in items} == {"golf", "walk"}
+    assert [it.label for it in items] == sorted(
+        (it.label for it in items), key=["golf", "walk"].index
+    )
+    assert all(it.path.suffix == ".amc" and it.path.is_file() for it in items)
+    assert {it.group for it in items if it.label == "golf"} == {"64"}  # the subject column
+    everything = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", exclude=["box"])
+    assert "skeleton" not in {it.label for it in everything}
+    assert "box" not in {it.label for it in everything}
+    with pytest.raises(ConfigError, match="no files"):
+        find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["swim"])
+    with pytest.raises(ConfigError, match="no such class"):
+        find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", exclude=["swim"])
+
+
+def test_one_folder_per_class(cmu_dir: Path, tmp_path: Path) -> None:
+    for label, files in {
+        "walk": ["35/35_01.amc"],
+        "golf": ["64/64_01.amc", "64/64_02.amc"],
+    }.items():
+        for f in files:
+            src = cmu_dir / f
+            dst = tmp_path / label / src.parent.name
+            dst.mkdir(parents=True, exist_ok=True)
+            (dst / src.name).symlink_to(src)
+            asf = src.parent / f"{src.parent.name}.asf"
+            if not (dst / asf.name).exists():
+                (dst / asf.name).symlink_to(asf)
+    items = find_labelled(tmp_path)
+    assert sorted((it.label, it.path.name) for it in items) == [
+        ("golf", "64_01.amc"),
+        ("golf", "64_02.amc"),
+        ("walk", "35_01.amc"),
+    ]
+    assert load_motion(items[0].path).n_frames > 0  # the skeleton beside it is found
+
+
+def test_train_config_from_toml(tmp_path: Path) -> None:
+    p = tmp_path / "train.toml"
+    p.write_text('mode = "paper"\nwindow_seconds = 0.5\ngpdm_rounds = 7\n')
+    cfg = TrainConfig.from_toml(p, gpdm_rounds=9, hop_seconds=None)
+    assert (cfg.mode, cfg.window_frames, cfg.gpdm_rounds, cfg.hop_frames) == ("paper", 20, 9, 10)
+    p.write_text("windw_seconds = 1\n")
+    with pytest.raises(ConfigError, match="unknown settings"):
+        TrainConfig.from_toml(p)
+    with pytest.raises(ConfigError, match="mode"):
+        TrainConfig(mode="fast")
+    with pytest.raises(ConfigError, match="at least 2"):
+        TrainConfig(window_seconds=0.01)
+
+
+def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> None:
+    model = load_model(tiny_bundle)
+    m = model.manifest
+    assert m["format"] == "motiond-bundle"
+    assert m["format_version"] == 1
+    assert set(m["files"]) == {
+        "projection.onnx",
+        "prototypes.npz",
+        "preprocess.json",
+        "latents.npz",
+    }
+    assert m["classes"] == ["walk", "golf", "sit"] == list(model.classes)
+    assert set(m["thresholds"]) == set(m["classes"])
+    assert len(m["channels"]) == 50
+    assert m["frame_rate"] == 40.0
+    assert m["input_frame_rate"] == 120.0
+    assert m["window"] == {"seconds": 1.0, "frames": 40}
+    assert m["hop"]["frames"] == 10
+    assert m["training"]["n_files"] == len(m["training"]["files"]) > 0
+    assert all(np.isfinite(v["objective"]) for v in m["training"]["fits"].values())
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle, broken)
+    data = bytearray((broken / "prototypes.npz").read_bytes())
+    data[-10] ^= 0xFF
+    (broken / "prototypes.npz").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        load_model(broken)
+
+    newer = tmp_path / "newer"
+    shutil.copytree(tiny_bundle, newer)
+    manifest = json.loads((newer / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (newer / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="version 99"):
+        load_model(newer)
+
+
+@pytest.fixture(scope="module")
+def quick(cmu_dir: Path) -> tuple[list[LabelledFile], object]:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])
+    return items, train(items[:-1], QUICK)
+
+
+def test_onnx_projection_equals_numpy_on_real_frames(quick: tuple) -> None:
+    items, trained = quick
+    model = trained.model
+    motion = load_motion(items[-1].path)  # not trained on
+    feats = model.preprocessor.features(motion)
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    onnx_latents = model.project(feats)
+    for i, space in enumerate(model.spaces):
+        ref = trained.class_models[space].project(z)
+        scale = np.abs(ref).max()
+        np.testing.assert_allclose(onnx_latents[:, i], ref, atol=1e-4 * max(scale, 1.0))
+
+
+def test_projecting_training_frames_reproduces_fitted_latents(quick: tuple) -> None:
+    _, trained = quick
+    for space, gpdm in trained.class_models.items():
+        # Back-constrained: the fitted latents are the projection of the training poses.
+        poses = gpdm.bc_centres_ + gpdm.mean_
+        feats = poses * trained.model.preprocessor.scale_ + trained.model.preprocessor.mean_
+        got = trained.model.project(feats)[:, trained.model.spaces.index(space)]
+        scale = np.abs(gpdm.X_).max()
+        np.testing.assert_allclose(got, gpdm.X_, atol=1e-4 * scale)
+
+
+def test_save_load_classify_equals_in_memory(quick: tuple, tmp_path: Path) -> None:
+    items, trained = quick
+    out = tmp_path / "b"
+    from motiond.models.bundle import write_bundle
+
+    write_bundle(out, trained.files, trained.manifest)
+    loaded = load_model(out)
+    test = items[-1:]
+    a = evaluate(trained.model, test)
+    b = evaluate(loaded, test)
+    pa = a.predictions[str(test[0].path)]
+    pb = b.predictions[str(test[0].path)]
+    assert len(pa) == len(pb) > 0
+    assert [p.label for p in pa] == [p.label for p in pb]
+    assert [p.distance for p in pa] == [p.distance for p in pb]
+
+
+def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
+    items, trained = quick
+    model = trained.model
+    first = items[0]
+    feats = model.preprocessor.features(load_motion(first.path))
+    sums = window_sums(
+        model.project(feats), model.spec.window, trained.manifest["prototype_hop_frames"]
+    )
+    desc = window_features(model.spec, sums)
+    m = model.matcher
+    z = (desc - m.center_) / m.scale_
+    # Every window of a training trial is a prototype: distance 0 to its own class.
+    d = m.class_distances(desc)
+    # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)
+    np.testing.assert_allclose(d[:, m.classes_.index(first.label)], 0.0, atol=1e-2)
+    assert z.shape[1] == m.prototypes_.shape[1]
+
+
+def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "walk"])
+    cfg = TrainConfig(mode="paper", gpdm_rounds=3, max_frames=100)
+    trained = train_bundle(tmp_path / "paper", items, cfg)
+    model = load_model(tmp_path / "paper")
+    assert model.spaces == ("shared",)
+    assert model.spec.blocks == ("invariants",)
+    assert model.spec.scale == "raw"
+    assert model.manifest["matching"]["normalization"] == "max"
+    assert model.matcher.prototypes_.shape[1] == 4
+    assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100

@@ -1,0 +1,151 @@
+"""`motiond watch`: prints predictions, filters streams, reports sequence gaps."""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import zmq
+
+from motiond.cli import main
+from motiond.daemon.events import ErrorEvent, Prediction
+from motiond.daemon.protocol import encode_error, encode_prediction, encode_status
+from motiond.daemon.watch import WatchStats, watch
+
+MODEL = {"name": "cmu9", "version": "3", "sha256": "ab" * 32}
+WAIT_MS = 3000
+
+
+def prediction(stream: str, seq: int, label: str = "walk") -> list[bytes]:
+    pred = Prediction(
+        stream=stream,
+        seq=seq,
+        time_start=seq * 0.25,
+        time_end=seq * 0.25 + 1.0,
+        label=label,
+        raw_label="run" if label == "unknown" else label,
+        distance=0.125,
+        margin=0.5,
+        top=((label, 0.125),),
+        invariants=(1.0, 2.0, 3.0, 4.0),
+        frames=40 + seq * 10,
+    )
+    return encode_prediction(pred, session="s-1", model=MODEL)
+
+
+@pytest.fixture
+def context() -> Iterator[zmq.Context[Any]]:
+    ctx = zmq.Context()
+    try:
+        yield ctx
+    finally:
+        ctx.destroy(linger=0)
+
+
+@pytest.fixture
+def xpub(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
+    # XPUB shows the subscriptions, so the test publishes only once watch listens.
+    sock = context.socket(zmq.XPUB)
+    sock.linger = 0
+    port = sock.bind_to_random_port("tcp://127.0.0.1")
+    return sock, f"tcp://127.0.0.1:{port}"
+
+
+def start_watch(address: str, **kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
+    out, err = io.StringIO(), io.StringIO()
+    result: dict[str, Any] = {"out": out, "err": err}
+    kwargs.setdefault("timeout", 5.0)
+
+    def target() -> None:
+        result["stats"] = watch(address, out=out, err=err, **kwargs)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    return thread, result
+
+
+def wait_for_subscriptions(sock: zmq.Socket[Any], n: int) -> list[bytes]:
+    topics = []
+    for _ in range(n):
+        assert sock.poll(WAIT_MS), f"only {topics} subscribed"
+        message = sock.recv()
+        assert message[0] == 1
+        topics.append(message[1:])
+    return sorted(topics)
+
+
+def finish(thread: threading.Thread, result: dict[str, Any]) -> tuple[WatchStats, str, str]:
+    thread.join(6)
+    assert not thread.is_alive()
+    return result["stats"], result["out"].getvalue(), result["err"].getvalue()
+
+
+def test_prints_predictions_and_reports_gaps(xpub) -> None:
+    sock, address = xpub
+    thread, result = start_watch(address, count=5, errors=True)
+    assert wait_for_subscriptions(sock, 3) == [b"error/", b"motion/", b"status/"]
+    sock.send_multipart(encode_status("ready", session="s-1", model=MODEL))
+    for parts in (
+        prediction("s1", 0),
+        prediction("s1", 1),
+        prediction("s2", 0),
+        encode_error(ErrorEvent("s2", "out_of_order", "seq 4 after 9", 4), session="s-1"),
+        prediction("s1", 4, label="unknown"),  # seq 2 and 3 were dropped
+        prediction("s2", 1),
+    ):
+        sock.send_multipart(parts)
+    stats, out, err = finish(thread, result)
+    lines = out.splitlines()
+    assert lines[0] == "s1 seq=0 [0.000, 1.000] walk distance=0.1250 margin=0.5000"
+    assert lines[3] == "s2 error seq=4 out_of_order: seq 4 after 9"
+    assert lines[4] == "s1 seq=4 [1.000, 2.000] unknown distance=0.1250 margin=0.5000 (nearest run)"
+    assert len(lines) == 6
+    assert "gap in stream s1: seq 4 after 1 (2 missed)" in err
+    assert "daemon s-1 ready (model cmu9 3)" in err
+    assert (stats.predictions, stats.errors, stats.statuses) == (5, 1, 1)
+    assert (stats.gaps, stats.missed, stats.gaps_by_stream) == (1, 2, {"s1": 2})
+    assert stats.streams == {"s1", "s2"}
+    assert not stats.timed_out
+    assert "5 predictions from 2 streams, 1 errors, 1 gap (2 missed)" in stats.summary()
+
+
+def test_one_stream_json_and_restarts(xpub) -> None:
+    sock, address = xpub
+    thread, result = start_watch(address, stream="s1", json_lines=True, count=3)
+    assert wait_for_subscriptions(sock, 2) == [b"motion/s1/", b"status/"]
+    sock.send_multipart(prediction("s10", 0))  # not s1: the topic ends with '/'
+    sock.send_multipart(prediction("s1", 5))
+    sock.send_multipart(prediction("s1", 0))  # the daemon forgot s1 and saw it again
+    sock.send_multipart([b"motion/s1/", b"\xc1"])
+    restarted = prediction("s1", 0)
+    sock.send_multipart(restarted)
+    stats, out, err = finish(thread, result)
+    objects = [json.loads(line) for line in out.splitlines()]
+    assert [(o["kind"], o["stream"], o["seq"]) for o in objects] == [("motion", "s1", 5)] + [
+        ("motion", "s1", 0)
+    ] * 2
+    assert objects[0]["model"] == MODEL
+    assert "started over at seq 0 (after 5)" in err
+    assert "skipped a message" in err
+    assert stats.undecodable == 1
+    assert stats.gaps == 0
+
+
+def test_timeout(xpub) -> None:
+    _, address = xpub
+    stats = watch(address, timeout=0.2, count=1, out=io.StringIO(), err=io.StringIO())
+    assert stats.timed_out
+    assert stats.predictions == 0
+    stats = watch(address, timeout=0.1, out=io.StringIO(), err=io.StringIO())
+    assert not stats.timed_out  # no --count: the timeout is the plan
+
+
+def test_cli_exit_status(xpub, capsys) -> None:
+    _, address = xpub
+    assert main(["watch", "--from", address, "--timeout", "0.1", "--count", "2"]) == 1
+    assert "watch: 0 predictions" in capsys.readouterr().err
+    assert main(["watch", "--from", address, "--timeout", "0.1"]) == 0

@@ -1,0 +1,259 @@
+"""``motiond evaluate``: stream labelled files through the daemon's pipeline and score it.
+
+Every file becomes one stream of raw frames at its own rate, declaring its
+channel names like a producer would; all files are streamed *concurrently*,
+one frame per stream per :meth:`~motiond.daemon.pipeline.Pipeline.process`
+call, so the windowing, the batched projection, the invariants and the
+matching are exactly what ``motiond serve`` runs. Each file's stream is
+flushed at its end (the resampler's last frames).
+
+A window's true label is its file's. Files of classes the model does not
+know (``motiond train --exclude-class X``) are scored apart, as the rejection
+test: the fraction of their windows published as ``unknown``.
+
+The JSON form (``--json``) is documented in docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from motiond.daemon.events import Prediction
+from motiond.daemon.model import Model
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.protocol import FrameBlock
+from motiond.models.motion import Motion
+from motiond.models.recognition import UNKNOWN
+from motiond.trainer.loader import load_motion
+from motiond.trainer.metrics import Report, classification_report, file_accuracy, majority_vote
+from motiond.trainer.train import LabelledFile
+
+__all__ = ["EVALUATION_FORMAT", "EVALUATION_VERSION", "Evaluation", "evaluate"]
+
+EVALUATION_FORMAT = "motiond-evaluation"
+#: Version of the ``--json`` layout (docs/evaluation.md).
+EVALUATION_VERSION = 1
+
+
+@dataclass
+class Evaluation:
+    """Scores of one model on labelled files.
+
+    Attributes
+    ----------
+    model : dict
+        ``name``, ``version``, ``sha256`` of the model.
+    report : Report
+        Window-level scores on files of known classes.
+    file_accuracy : float
+        Majority vote per file (known classes).
+    files : list of dict
+        Per file: ``file``, ``label``, ``predicted`` (majority), ``windows``,
+        ``correct`` (windows), ``unknown`` (windows rejected).
+    unseen : dict of class -> dict
+        Classes the model does not know: ``windows`` and ``unknown_rate``.
+    known_rejected : float
+        Fraction of known-class windows published as ``unknown``.
+    seconds : float
+        Wall time in the pipeline (all stages, all files).
+    inference_seconds : float
+        Of which onnxruntime calls.
+    frames : int
+        Raw frames streamed.
+    windows : int
+        Windows classified (all files).
+    predictions : dict of file -> list of Prediction
+    """
+
+    model: dict[str, str]
+    report: Report
+    file_accuracy: float
+    files: list[dict[str, Any]]
+    unseen: dict[str, dict[str, float]]
+    known_rejected: float
+    seconds: float
+    inference_seconds: float
+    frames: int
+    windows: int
+    predictions: dict[str, list[Prediction]] = field(repr=False, default_factory=dict)
+
+    @property
+    def ms_per_window(self) -> float:
+        """Pipeline time per classified window (ms), preprocessing included."""
+        return 1000.0 * self.seconds / max(self.windows, 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``--json`` document (docs/evaluation.md)."""
+        rep = self.report.to_dict()
+        return {
+            "format": EVALUATION_FORMAT,
+            "version": EVALUATION_VERSION,
+            "model": self.model,
+            "windows": rep["n"],
+            "accuracy": rep["accuracy"],
+            "macro_f1": rep["macro_f1"],
+            "rejection_rate": rep["rejection_rate"],
+            "file_accuracy": self.file_accuracy,
+            "per_class": rep["per_class"],
+            "confusion": rep["confusion"],
+            "files": self.files,
+            "rejection": {"known_rejected": self.known_rejected, "unseen": self.unseen},
+            "cost": {
+                "frames": self.frames,
+                "windows_all": self.windows,
+                "seconds": self.seconds,
+                "ms_per_window": self.ms_per_window,
+                "inference_ms_per_window": 1000.0 * self.inference_seconds / max(self.windows, 1),
+                "us_per_frame": 1e6 * self.seconds / max(self.frames, 1),
+            },
+        }
+
+    def format(self) -> str:
+        """Human-readable summary."""
+        lines = [
+            f"model {self.model['name']} (sha256 {self.model['sha256'][:12]})",
+            self.report.format(),
+            f"file accuracy {self.file_accuracy:.3f} "
+            f"({sum(f['label'] == f['predicted'] for f in self.files if f['known'])}"
+            f"/{sum(f['known'] for f in self.files)} files)",
+            f"known windows rejected {self.known_rejected:.3f}",
+        ]
+        for c, u in self.unseen.items():
+            lines.append(
+                f"unseen class {c}: {u['windows']:.0f} windows, {u['unknown_rate']:.3f} unknown"
+            )
+        lines.append(
+            f"cost {self.ms_per_window:.3f} ms per window in the pipeline "
+            f"({1e6 * self.seconds / max(self.frames, 1):.1f} us per raw frame; "
+            f"{1000.0 * self.inference_seconds / max(self.windows, 1):.3f} ms of it onnxruntime)"
+        )
+        return "\n".join(lines)
+
+    def dump_json(self) -> str:
+        """The ``--json`` document as text."""
+        return json.dumps(self.to_dict(), indent=1)
+
+
+def _stream_frames(motion: Motion) -> tuple[NDArray[np.float32], tuple[str, ...]]:
+    """The motion's raw frames as float32, all its channels (the stream declares them)."""
+    return np.ascontiguousarray(motion.frames, dtype=np.float32), tuple(motion.channels)
+
+
+def evaluate(
+    model: Model,
+    items: Sequence[LabelledFile],
+    *,
+    settings: PipelineSettings | None = None,
+    motions: Mapping[Path, Motion] | None = None,
+) -> Evaluation:
+    """Stream every file through a fresh :class:`Pipeline` and score the windows.
+
+    Parameters
+    ----------
+    model : Model
+    items : sequence of LabelledFile
+    settings : PipelineSettings, optional
+        Default: the bundle's window and hop, rejection on, no smoothing,
+        and room for every file as its own stream.
+    motions : mapping of path -> Motion, optional
+        Already loaded motions.
+    """
+    cfg = settings or PipelineSettings(max_streams=max(len(items), 1))
+    pipe = Pipeline(model, cfg)
+    loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
+    names = [f"{i}:{it.path.name}" for i, it in enumerate(items)]
+    data = [_stream_frames(loaded[it.path]) for it in items]
+    rates = [float(loaded[it.path].frame_rate) for it in items]
+    preds: dict[str, list[Prediction]] = {n: [] for n in names}
+    seconds = 0.0
+    inference = 0.0
+    n_windows = 0
+    longest = max((d[0].shape[0] for d in data), default=0)
+    for t in range(longest):
+        blocks = []
+        for name, (frames, channels), rate in zip(names, data, rates, strict=True):
+            if t < frames.shape[0]:
+                first = t == 0
+                blocks.append(
+                    FrameBlock(
+                        name,
+                        t,
+                        t / rate,
+                        frames[t : t + 1],
+                        channels if first else None,
+                        rate if first else None,
+                    )
+                )
+        t0 = time.perf_counter()
+        out, errors, stats = pipe.process(blocks)
+        seconds += time.perf_counter() - t0
+        if errors:
+            raise RuntimeError(f"the pipeline rejected evaluation frames: {errors[:3]}")
+        inference += sum(stats.inference_seconds)
+        n_windows += stats.windows
+        for p in out:
+            preds[p.stream].append(p)
+        for name, (frames, _), _rate in zip(names, data, rates, strict=True):
+            if t == frames.shape[0] - 1:
+                t0 = time.perf_counter()
+                tail, st = pipe.flush(name)
+                seconds += time.perf_counter() - t0
+                inference += sum(st.inference_seconds)
+                n_windows += st.windows
+                preds[name] += tail
+
+    classes = model.classes
+    y_true: list[str] = []
+    y_pred: list[str] = []
+    files: list[str] = []
+    per_file: list[dict[str, Any]] = []
+    unseen: dict[str, list[str]] = {}
+    for name, it in zip(names, items, strict=True):
+        labels = [p.label for p in preds[name]]
+        known = it.label in classes
+        if known:
+            y_true += [it.label] * len(labels)
+            y_pred += labels
+            files += [str(it.path)] * len(labels)
+        else:
+            unseen.setdefault(it.label, []).extend(labels)
+        per_file.append(
+            {
+                "file": str(it.path),
+                "label": it.label,
+                "known": known,
+                "predicted": majority_vote([name] * len(labels), labels)[name] if labels else None,
+                "windows": len(labels),
+                "correct": sum(lab == it.label for lab in labels),
+                "unknown": sum(lab == UNKNOWN for lab in labels),
+            }
+        )
+    report = classification_report(y_true, y_pred, classes)
+    facc = file_accuracy(files, y_true, y_pred)[0] if files else float("nan")
+    known_rejected = float(np.mean([p == UNKNOWN for p in y_pred])) if y_pred else float("nan")
+    unseen_scores = {
+        c: {"windows": float(len(v)), "unknown_rate": float(np.mean([p == UNKNOWN for p in v]))}
+        for c, v in unseen.items()
+        if v
+    }
+    return Evaluation(
+        model=model.info(),
+        report=report,
+        file_accuracy=float(facc),
+        files=per_file,
+        unseen=unseen_scores,
+        known_rejected=known_rejected,
+        seconds=seconds,
+        inference_seconds=inference,
+        frames=int(sum(d[0].shape[0] for d in data)),
+        windows=n_windows,
+        predictions={str(it.path): preds[n] for n, it in zip(names, items, strict=True)},
+    )

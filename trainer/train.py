@@ -1,0 +1,529 @@
+"""``motiond train``: labelled mocap in, a recognition bundle out.
+
+Steps (docs/bundle.md describes the result file by file):
+
+1. **Data**: labelled files from a labels table (TSV with ``file`` and
+   ``label`` columns, paths relative to the data folder; ``skeleton`` rows
+   are skipped, an optional ``subject`` column groups trials) or from one
+   folder per class (:func:`find_labelled`).
+2. **Preprocessing**: one :class:`~motiond.models.preprocess.Preprocessor`
+   fitted on all training motions (50 body DOFs, heading-free root, 40 Hz).
+3. **Latent spaces**: ``mode="motiond"`` (the default) fits one GPDM per class
+   (:func:`~motiond.trainer.classfit.fit_class_models`); ``mode="paper"``
+   fits one GPDM on all classes together, as the paper does.
+4. **Projection graph**: :func:`~motiond.trainer.onnx_export.build_projection_graph`.
+5. **Prototypes**: every training trial is projected *through the exported
+   graph* (the daemon's own path) and cut into windows of ``window_seconds``
+   every ``prototype_hop_seconds``, each described by
+   :func:`~motiond.models.recognition.window_features`.
+6. **Matching**: :class:`~motiond.models.recognition.PrototypeMatcher` with
+   per-class rejection thresholds calibrated on the training windows.
+
+Modes
+-----
+``motiond`` (default)
+    C latent spaces, one per class; per space the window's four invariants on
+    a log scale (scale-free shape) and its latent centroid; z-scored columns.
+``paper``
+    One shared latent space; the four raw invariants; columns divided by
+    their maximum (the paper's Table III). Kept for comparison.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import tomllib
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motiond import __version__
+from motiond.daemon.model import (
+    MANIFEST_KIND,
+    PREPROCESS_FILE,
+    PROJECTION_FILE,
+    PROTOTYPES_FILE,
+    Model,
+    model_from_files,
+)
+from motiond.data import read_index
+from motiond.errors import ConfigError
+from motiond.models.bundle import arrays_to_npz, write_bundle
+from motiond.models.motion import Motion
+from motiond.models.preprocess import Preprocessor
+from motiond.models.recognition import FeatureSpec, PrototypeMatcher, window_features, window_sums
+from motiond.trainer.classfit import fit_class_models
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.loader import load_motion
+from motiond.trainer.onnx_export import build_projection_graph
+
+__all__ = [
+    "MODES",
+    "LabelledFile",
+    "TrainConfig",
+    "TrainedBundle",
+    "find_labelled",
+    "format_manifest",
+    "train",
+    "train_bundle",
+]
+
+logger = logging.getLogger("motiond.trainer.train")
+
+MODES = ("motiond", "paper")
+SKELETON_LABEL = "skeleton"
+SHARED_SPACE = "shared"
+#: Suffixes of motion files found in class folders.
+MOTION_SUFFIXES = (".amc", ".bvh", ".csv", ".npz", ".npy")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``motiond train`` (also read from ``--config train.toml``).
+
+    Attributes
+    ----------
+    mode : str
+        ``"motiond"`` (per-class latent spaces) or ``"paper"`` (one shared space).
+    rate : float
+        Preprocessed frame rate (Hz).
+    window_seconds, hop_seconds : float
+        Window length and the hop between a stream's windows.
+    prototype_hop_seconds : float
+        Hop between training windows (prototypes at several phases).
+    max_frames : int
+        Frames per GPDM fit (budget per class; the shared model's in paper mode).
+    gpdm_rounds : int
+        GPDM optimisation rounds (10 SCG iterations each).
+    bc_width_scale : float
+        Width of the back-constraint pose kernel as a multiple of the median
+        heuristic's inverse width (< 1: wider; see docs/training.md).
+    rejection_k : float
+        Thresholds at mean + k std of the calibration distances.
+    seed : int
+        Segment selection seed.
+    n_jobs : int
+        Parallel GPDM fits (local processes).
+    name : str
+        Model name recorded in the manifest (default: the output folder's name).
+    model_version : str
+        Version string recorded in the manifest.
+    """
+
+    mode: str = "motiond"
+    rate: float = 40.0
+    window_seconds: float = 1.0
+    hop_seconds: float = 0.25
+    prototype_hop_seconds: float = 0.25
+    max_frames: int = 400
+    gpdm_rounds: int = 100
+    bc_width_scale: float = 0.25
+    rejection_k: float = 5.0
+    seed: int = 0
+    n_jobs: int = 1
+    name: str = ""
+    model_version: str = "1"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in (
+            "rate",
+            "window_seconds",
+            "hop_seconds",
+            "prototype_hop_seconds",
+            "bc_width_scale",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive number, got {v!r}")
+        if self.window_frames < 2:
+            raise ConfigError(
+                f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
+                f"{self.window_frames} frames; a window needs at least 2"
+            )
+        for name in ("max_frames", "gpdm_rounds", "n_jobs"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or (v < 1 and name != "n_jobs"):
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+
+    @property
+    def window_frames(self) -> int:
+        """W at ``rate``."""
+        return round(self.window_seconds * self.rate)
+
+    @property
+    def hop_frames(self) -> int:
+        """The stream hop in frames at ``rate`` (>= 1)."""
+        return max(1, round(self.hop_seconds * self.rate))
+
+    @property
+    def prototype_hop_frames(self) -> int:
+        """The prototype hop in frames at ``rate`` (>= 1)."""
+        return max(1, round(self.prototype_hop_seconds * self.rate))
+
+    def feature_spec(self) -> FeatureSpec:
+        """The descriptor of this mode."""
+        if self.mode == "paper":
+            return FeatureSpec(self.window_frames, self.hop_frames, ("invariants",), "raw")
+        return FeatureSpec(self.window_frames, self.hop_frames, ("invariants", "centroid"), "log")
+
+    @property
+    def normalization(self) -> str:
+        """Column normalisation of the matcher for this mode."""
+        return "max" if self.mode == "paper" else "zscore"
+
+    @classmethod
+    def from_toml(cls, path: str | Path, **overrides: Any) -> TrainConfig:
+        """Settings from a TOML file (flat keys named as the attributes), then ``overrides``."""
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{p}: cannot read the training config: {exc}") from exc
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{p}: unknown settings {unknown}; expected some of {sorted(known)}")
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class LabelledFile:
+    """One training or test motion file.
+
+    Attributes
+    ----------
+    path : Path
+    label : str
+    group : str
+        Its subject (from a ``subject`` column) or, without one, its folder.
+    """
+
+    path: Path
+    label: str
+    group: str
+
+
+def find_labelled(
+    data: str | Path,
+    labels: str | Path | None = None,
+    *,
+    classes: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
+) -> list[LabelledFile]:
+    """Labelled motion files under ``data``.
+
+    Parameters
+    ----------
+    data : folder
+        With ``labels``: the folder the table's paths are relative to.
+        Without: one subfolder per class holding its motion files
+        (``.amc .bvh .csv .npz .npy``; ASF skeletons are found beside AMCs).
+    labels : TSV file, optional
+        Columns ``file`` and ``label`` (``subject`` optional; others ignored).
+    classes : sequence of str, optional
+        Keep only these classes (in this order).
+    exclude : sequence of str
+        Drop these classes (``--exclude-class``, for rejection tests).
+    """
+    root = Path(data)
+    if not root.is_dir():
+        raise ConfigError(f"data folder {root} does not exist")
+    items: list[LabelledFile] = []
+    if labels is not None:
+        for row in read_index(labels):
+            if row.label == SKELETON_LABEL:
+                continue
+            items.append(
+                LabelledFile(root / row.file, row.label, row.subject or str(Path(row.file).parent))
+            )
+    else:
+        for sub in sorted(p for p in root.iterdir() if p.is_dir()):
+            for f in sorted(sub.rglob("*")):
+                if f.suffix.lower() in MOTION_SUFFIXES and f.is_file():
+                    items.append(LabelledFile(f, sub.name, str(f.parent.relative_to(root))))
+    present = list(dict.fromkeys(it.label for it in items))
+    if classes:
+        missing = [c for c in classes if c not in present]
+        if missing:
+            raise ConfigError(f"classes {missing} have no files (found {present})")
+        order = {c: i for i, c in enumerate(classes)}
+        items = sorted((it for it in items if it.label in order), key=lambda it: order[it.label])
+    bad = [c for c in exclude if c not in present]
+    if bad:
+        raise ConfigError(f"--exclude-class {bad}: no such class (found {present})")
+    items = [it for it in items if it.label not in set(exclude)]
+    if not items:
+        raise ConfigError(f"no labelled motion files found under {root}")
+    for it in items:
+        if not it.path.is_file():
+            raise ConfigError(f"{it.path}: listed in the labels table but missing")
+    return items
+
+
+@dataclass
+class TrainedBundle:
+    """What :func:`train` produced, before or after writing.
+
+    Attributes
+    ----------
+    files : dict of name -> bytes
+        The bundle's files besides the manifest.
+    manifest : dict
+        The manifest fields (the writer adds format, version, files, created).
+    model : Model
+        The in-memory model built from exactly these bytes.
+    class_models : dict of space -> GPDM
+    seconds : float
+        Wall time of training.
+    """
+
+    files: dict[str, bytes]
+    manifest: dict[str, Any]
+    model: Model
+    class_models: dict[str, GPDM] = field(repr=False)
+    seconds: float = 0.0
+
+
+def _motion_frames(motion: Motion) -> int:
+    return int(motion.frames.shape[0])
+
+
+def train(
+    items: Sequence[LabelledFile],
+    config: TrainConfig | None = None,
+    *,
+    motions: Mapping[Path, Motion] | None = None,
+    model_cache: dict[tuple[Any, ...], GPDM] | None = None,
+) -> TrainedBundle:
+    """Fit everything a bundle holds.
+
+    Parameters
+    ----------
+    items : sequence of LabelledFile
+    config : TrainConfig, optional
+    motions : mapping of path -> Motion, optional
+        Already loaded motions (others are loaded).
+    model_cache : dict, optional
+        Reuse of class GPDMs across calls (cross-validation): keyed by the
+        space, its sorted training files and the GPDM settings. Valid because a
+        class model depends only on its own trials: the Preprocessor's fitted
+        mean is subtracted again by every GPDM and its scale is 1.
+    """
+    cfg = config or TrainConfig()
+    t_start = time.perf_counter()
+    loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
+    ordered = [loaded[it.path] for it in items]
+    prep = Preprocessor(target_rate=cfg.rate).fit(ordered)
+    feats = {it.path: prep.features(loaded[it.path]) for it in items}
+    classes = list(dict.fromkeys(it.label for it in items))
+    if len(classes) < 2 and cfg.mode == "motiond":
+        logger.warning(
+            "training a recogniser of a single class: every window is that class or unknown"
+        )
+    by_space: dict[str, list[LabelledFile]] = (
+        {c: [it for it in items if it.label == c] for c in classes}
+        if cfg.mode == "motiond"
+        else {SHARED_SPACE: list(items)}
+    )
+    models: dict[str, GPDM] = {}
+    need: dict[str, list[np.ndarray]] = {}
+    keys: dict[str, tuple[Any, ...]] = {}
+    gpdm_params = {"n_rounds": cfg.gpdm_rounds, "bc_width_scale": cfg.bc_width_scale}
+    settings_key = (cfg.rate, cfg.max_frames, cfg.seed, *sorted(gpdm_params.items()))
+    for space, its in by_space.items():
+        key = (space, tuple(sorted(str(it.path) for it in its)), settings_key)
+        keys[space] = key
+        if model_cache is not None and key in model_cache:
+            models[space] = model_cache[key]
+        else:
+            need[space] = [(feats[it.path] - prep.mean_) / prep.scale_ for it in its]
+    fit_summary: dict[str, dict[str, Any]] = {}
+    if need:
+        fitted = fit_class_models(
+            need,
+            prep,
+            max_frames=cfg.max_frames,
+            gpdm_params=gpdm_params,
+            seed=cfg.seed,
+            n_jobs=cfg.n_jobs,
+        )
+        for row in fitted.summary:
+            fit_summary[row.label] = {
+                "frames_used": row.frames_used,
+                "frames_available": row.frames_available,
+                "objective": row.objective,
+                "seconds": round(row.seconds, 3),
+            }
+        for space in need:
+            models[space] = fitted.models[space]
+            if model_cache is not None:
+                model_cache[keys[space]] = fitted.models[space]
+    models = {space: models[space] for space in by_space}
+    graph = build_projection_graph(prep, models).SerializeToString()
+
+    spec = cfg.feature_spec()
+    files = {
+        PROJECTION_FILE: graph,
+        PREPROCESS_FILE: json.dumps(prep.to_dict(), indent=1).encode("utf-8"),
+    }
+    latents_arrays = {f"latent_{i}": m.X_ for i, m in enumerate(models.values())}
+    files["latents.npz"] = arrays_to_npz(latents_arrays)
+    rates = Counter(float(m.frame_rate) for m in ordered)
+    input_rate = rates.most_common(1)[0][0]
+    manifest: dict[str, Any] = {
+        "kind": MANIFEST_KIND,
+        "name": cfg.name,
+        "model_version": cfg.model_version,
+        "trainer_version": __version__,
+        "mode": cfg.mode,
+        "channels": list(prep.input_channels_),
+        "units": {
+            "angles": "degrees",
+            "root_translation": "the training data's length unit",
+            "length_unit_m": ordered[0].length_unit_m,
+        },
+        "input_frame_rate": input_rate,
+        "frame_rate": prep.rate_,
+        "window": {"seconds": cfg.window_seconds, "frames": spec.window},
+        "hop": {"seconds": cfg.hop_seconds, "frames": spec.hop},
+        "prototype_hop_frames": cfg.prototype_hop_frames,
+        "latent_dims": int(next(iter(models.values())).X_.shape[1]),
+        "spaces": list(models),
+        "features": spec.to_dict(),
+        "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
+        "training": {
+            "files": [str(it.path) for it in items],
+            "n_files": len(items),
+            "frames": int(sum(_motion_frames(m) for m in ordered)),
+            "feature_frames": int(sum(f.shape[0] for f in feats.values())),
+            "fits": fit_summary,
+            "config": asdict(cfg),
+        },
+    }
+    # Prototypes through the exported graph: the exact path the daemon runs.
+    partial = model_from_files(
+        Path(cfg.name or "bundle"),
+        {**manifest, "features": spec.to_dict()},
+        {
+            **files,
+            PROTOTYPES_FILE: _placeholder_prototypes(spec, len(models), manifest["latent_dims"]),
+        },
+        sha256="",
+    )
+    rows, labels, groups = [], [], []
+    for it in items:
+        lat = partial.project(feats[it.path])
+        sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
+        if sums.moments.shape[0] == 0:
+            logger.warning("%s: shorter than one window; no prototypes from it", it.path)
+            continue
+        rows.append(window_features(spec, sums))
+        labels += [it.label] * sums.moments.shape[0]
+        groups += [str(it.path)] * sums.moments.shape[0]
+    if not rows:
+        raise ConfigError(f"no training file is as long as one window ({cfg.window_seconds} s)")
+    missing = [c for c in classes if c not in set(labels)]
+    if missing:
+        raise ConfigError(f"classes {missing} have no trial as long as one window")
+    matcher = PrototypeMatcher(cfg.normalization, cfg.rejection_k).fit(
+        np.vstack(rows), labels, groups
+    )
+    files[PROTOTYPES_FILE] = arrays_to_npz(matcher.to_arrays())
+    manifest["classes"] = list(matcher.classes_)
+    manifest["thresholds"] = dict(zip(matcher.classes_, matcher.thresholds_.tolist(), strict=True))
+    manifest["training"]["prototypes"] = int(matcher.prototypes_.shape[0])
+    manifest["training"]["per_class"] = {
+        c: {
+            "files": sum(it.label == c for it in items),
+            "frames": int(sum(_motion_frames(loaded[it.path]) for it in items if it.label == c)),
+            "prototypes": labels.count(c),
+        }
+        for c in classes
+    }
+    model = model_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
+    return TrainedBundle(files, manifest, model, models, time.perf_counter() - t_start)
+
+
+def _placeholder_prototypes(spec: FeatureSpec, n_spaces: int, q: int) -> bytes:
+    """A one-prototype matcher, so the graph can be run before the prototypes exist."""
+    width = spec.width(n_spaces, q)
+    m = PrototypeMatcher().fit(np.zeros((1, width)), ["_"])
+    return arrays_to_npz(m.to_arrays())
+
+
+def train_bundle(
+    out: str | Path,
+    items: Sequence[LabelledFile],
+    config: TrainConfig | None = None,
+    *,
+    overwrite: bool = False,
+) -> TrainedBundle:
+    """:func:`train`, then write the bundle to ``out``; returns what was written."""
+    cfg = config or TrainConfig()
+    target = Path(out)
+    if target.exists() and not overwrite:
+        # Before the fits: a long training run must not end in this error.
+        raise ConfigError(f"{target} exists; pass overwrite=True (--overwrite) to replace it")
+    if not cfg.name:
+        cfg = replace(cfg, name=target.name)
+    trained = train(items, cfg)
+    write_bundle(target, trained.files, trained.manifest, overwrite=overwrite)
+    return trained
+
+
+def format_manifest(manifest: Mapping[str, Any]) -> str:
+    """``motiond inspect``: the manifest in human form."""
+    m = manifest
+    tr = m.get("training", {})
+    feat = m.get("features", {})
+    match = m.get("matching", {})
+    n_spaces = len(m.get("spaces", []))
+    lines = [
+        f"bundle      {m.get('name')}  model version {m.get('model_version')}, "
+        f"bundle format {m.get('format_version')}",
+        f"created     {m.get('created')} by motiond {m.get('trainer_version')}",
+        f"mode        {m.get('mode')}: {n_spaces} latent space(s) of {m.get('latent_dims')} dims",
+        f"features    {', '.join(feat.get('blocks', []))} ({feat.get('scale')} scale, "
+        f"rule {feat.get('rule')}); {match.get('normalization')} columns, "
+        f"rejection at mean + {match.get('rejection_k')} std",
+        f"input       {len(m.get('channels', []))} channels at {m.get('input_frame_rate')} Hz, "
+        f"features at {m.get('frame_rate')} Hz",
+        f"window      {m['window']['seconds']} s = {m['window']['frames']} frames, "
+        f"hop {m['hop']['seconds']} s = {m['hop']['frames']} frames",
+        f"training    {tr.get('n_files')} files, {tr.get('frames')} frames, "
+        f"{tr.get('prototypes')} prototypes",
+        "",
+        f"{'class':<12} {'files':>5} {'frames':>7} {'prototypes':>10} {'threshold':>9} "
+        f"{'gpdm frames':>11} {'objective':>10}",
+    ]
+    fits = tr.get("fits", {})
+    for c in m.get("classes", []):
+        pc = tr.get("per_class", {}).get(c, {})
+        fit = fits.get(c, {})
+        obj = fit.get("objective")
+        threshold = m.get("thresholds", {}).get(c, float("nan"))
+        objective = "" if obj is None else f"{obj:.1f}"
+        lines.append(
+            f"{c:<12} {pc.get('files', ''):>5} {pc.get('frames', ''):>7} "
+            f"{pc.get('prototypes', ''):>10} {threshold:>9.3f} "
+            f"{fit.get('frames_used', ''):>11} {objective:>10}"
+        )
+    if SHARED_SPACE in fits:
+        f = fits[SHARED_SPACE]
+        lines.append(
+            f"shared GPDM: {f.get('frames_used')} frames, objective {f.get('objective'):.1f}"
+        )
+    lines += ["", "files"]
+    for name, entry in sorted(m.get("files", {}).items()):
+        digest = str(entry.get("sha256", ""))
+        lines.append(f"  {name:<18} {entry.get('bytes', 0):>10} bytes  sha256 {digest[:16]}")
+    return "\n".join(lines)
