@@ -18,7 +18,7 @@ awk -F'\t' -v held="^($held_re)\$" 'NR == 1 || ($1 !~ held && $3 != "box")' \
   "$CMU/INDEX.tsv" > "$WORK/train.tsv"
 
 if [ ! -f "$WORK/bundle/manifest.json" ]; then
-  echo "== training on $(($(wc -l < "$WORK/train.tsv") - 1)) rows of INDEX.tsv (about 3 minutes on 2 cores)"
+  echo "== training on $(($(wc -l < "$WORK/train.tsv") - 1)) rows of INDEX.tsv (about 2 minutes on 2 cores)"
   "$BIN/motiond" train --data "$CMU" --labels "$WORK/train.tsv" --out "$WORK/bundle" \
     --jobs 2 --name cmu-demo --overwrite
 else

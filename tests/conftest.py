@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+import zmq
 
 from motiond.data import DATA_ENV, IndexRow, data_root, read_index
 
@@ -56,3 +59,13 @@ def tiny_held_out(cmu_dir: Path) -> list[tuple[Path, str]]:
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=TINY_CLASSES)
     held = {it.label: it for it in items}
     return [(it.path, it.label) for it in held.values()]
+
+
+@pytest.fixture
+def context() -> Iterator[zmq.Context[Any]]:
+    """A ZeroMQ context whose sockets are closed with linger 0 at the end of the test."""
+    ctx = zmq.Context()
+    try:
+        yield ctx
+    finally:
+        ctx.destroy(linger=0)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -19,15 +18,6 @@ from motiond.models.motion import Motion
 from motiond.trainer.loader import load_motion
 
 WAIT_MS = 3000
-
-
-@pytest.fixture
-def context() -> Iterator[zmq.Context[Any]]:
-    ctx = zmq.Context()
-    try:
-        yield ctx
-    finally:
-        ctx.destroy(linger=0)
 
 
 @pytest.fixture

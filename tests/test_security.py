@@ -43,15 +43,6 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return paths
 
 
-@pytest.fixture
-def context() -> Iterator[zmq.Context[Any]]:
-    ctx = zmq.Context()
-    try:
-        yield ctx
-    finally:
-        ctx.destroy(linger=0)
-
-
 class Server:
     """A CURVE PULL server with authenticator and handshake monitor."""
 

@@ -261,15 +261,6 @@ def assert_same(got: list[dict[str, Any]], want: list[Prediction]) -> None:
     )
 
 
-@pytest.fixture
-def context() -> Iterator[zmq.Context[Any]]:
-    ctx = zmq.Context()
-    try:
-        yield ctx
-    finally:
-        ctx.destroy(linger=0)
-
-
 @pytest.fixture(scope="module")
 def motions(tiny_held_out: list[tuple[Path, str]]) -> dict[str, Motion]:
     """The held-out trial of each class, by label."""

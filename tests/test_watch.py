@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import threading
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -35,15 +34,6 @@ def prediction(stream: str, seq: int, label: str = "walk") -> list[bytes]:
         frames=40 + seq * 10,
     )
     return encode_prediction(pred, session="s-1", model=MODEL)
-
-
-@pytest.fixture
-def context() -> Iterator[zmq.Context[Any]]:
-    ctx = zmq.Context()
-    try:
-        yield ctx
-    finally:
-        ctx.destroy(linger=0)
 
 
 @pytest.fixture
