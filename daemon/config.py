@@ -190,8 +190,8 @@ SETTINGS: Final[tuple[Setting, ...]] = (
     Setting(
         "smoothing_windows",
         int,
-        1,
-        "publish the majority label of a stream's last k windows (1: off)",
+        None,
+        "publish the majority label of a stream's last k windows (1: off; default: the bundle's)",
         minimum=1,
     ),
     Setting(
@@ -281,7 +281,7 @@ class DaemonConfig:
     intra_op_threads: int
     window_seconds: float | None
     hop_seconds: float | None
-    smoothing_windows: int
+    smoothing_windows: int | None
     publish_mode: str
     top_k: int
     rejection: bool

@@ -96,6 +96,11 @@ class Model:
         return float(self.preprocessor.rate_)
 
     @property
+    def smoothing_windows(self) -> int:
+        """Windows a stream's published label is the majority of (1: none), as trained."""
+        return int(self.manifest.get("smoothing_windows", 1))
+
+    @property
     def n_latent(self) -> int:
         """Q."""
         return int(self.manifest["latent_dims"])

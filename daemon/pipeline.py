@@ -76,8 +76,9 @@ class PipelineSettings:
     ----------
     window, hop : int or None
         Window and hop in preprocessed frames; None: the bundle's.
-    smoothing : int
-        Publish the majority label of the last k windows (1: off).
+    smoothing : int or None
+        Publish the majority label of the last k windows (1: off); None:
+        the bundle's ``smoothing_windows``.
     publish_mode : str
         ``"every"`` window, or only on ``"change"`` of the published label.
     top_k : int
@@ -94,7 +95,7 @@ class PipelineSettings:
 
     window: int | None = None
     hop: int | None = None
-    smoothing: int = 1
+    smoothing: int | None = None
     publish_mode: str = "every"
     top_k: int = 3
     rejection: bool = True
@@ -108,7 +109,7 @@ class PipelineSettings:
                 f"publish_mode must be 'every' or 'change', got {self.publish_mode!r}"
             )
         for name in ("smoothing", "top_k", "max_streams", "batch_max_frames"):
-            if int(getattr(self, name)) < 1:
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.stream_ttl <= 0:
             raise ConfigError(f"stream_ttl must be > 0 seconds, got {self.stream_ttl!r}")
@@ -194,6 +195,7 @@ class Pipeline:
             )
         if self.hop < 1:
             raise ConfigError(f"hop must be >= 1 frame, got {self.hop}")
+        self.smoothing = int(self.settings.smoothing or model.smoothing_windows)
         self._prep = MultiStreamPreprocessor(model.preprocessor, normalize=False)
         self._acc = WindowAccumulator(
             self.window, self.hop, len(model.spaces), model.n_latent, rule=spec.rule
@@ -478,7 +480,7 @@ class Pipeline:
         return spaces.index(label) if label in spaces else 0
 
     def _smooth(self, st: _Stream, label: str) -> str:
-        k = self.settings.smoothing
+        k = self.smoothing
         if k <= 1:
             return label
         st.recent.append(label)

@@ -29,7 +29,7 @@ fi
 INGEST=tcp://127.0.0.1:15555
 PUBLISH=tcp://127.0.0.1:15556
 "$BIN/motiond" serve --model "$WORK/bundle" --ingest-bind "$INGEST" --publish-bind "$PUBLISH" \
-  --http-bind 127.0.0.1:0 --log-format text --smoothing-windows 3 --publish-mode change &
+  --http-bind 127.0.0.1:0 --log-format text --publish-mode change &
 SERVE=$!
 trap 'kill $SERVE 2>/dev/null || true' EXIT INT TERM
 sleep 3
@@ -37,7 +37,7 @@ sleep 3
 files=""
 for f in $HELD; do files="$files $CMU/$f"; done
 echo "== replaying the held-back trials as live streams held-0..held-5 (true classes: walk run jump golf karate sit);"
-echo "   the daemon publishes a stream's label when it changes (majority of its last 3 windows)"
+echo "   the daemon publishes a stream's label when it changes (the majority of its last 5 windows, the bundle's smoothing)"
 "$BIN/motiond" watch --from "$PUBLISH" --timeout 40 &
 WATCH=$!
 sleep 1

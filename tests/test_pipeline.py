@@ -24,6 +24,9 @@ from motiond.trainer.loader import load_motion
 
 pytestmark = pytest.mark.data
 
+#: The window's own label: batch comparisons need it (the bundle smooths by default).
+UNSMOOTHED = PipelineSettings(smoothing=1)
+
 
 @pytest.fixture(scope="module")
 def model(tiny_bundle: Path) -> Model:
@@ -62,7 +65,7 @@ def _feed(pipe: Pipeline, stream: str, frames: np.ndarray, chunk: int = 1, **dec
 
 def test_streaming_equals_batch_descriptors(model: Model, motions: dict[str, Motion]) -> None:
     motion = motions["walk"]
-    preds = _feed(Pipeline(model), "s", _model_frames(model, motion))
+    preds = _feed(Pipeline(model, UNSMOOTHED), "s", _model_frames(model, motion))
     # The batch path: the whole file's features, projected at once, windows from prefix sums.
     feats = model.preprocessor.features(motion)
     sums = window_sums(model.project(feats), model.spec.window, model.spec.hop)
@@ -186,8 +189,10 @@ def test_smoothing_and_publish_on_change(model: Model, motions: dict[str, Motion
     frames = np.concatenate(
         [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
     )
-    every = _feed(Pipeline(model), "x", frames)
-    changes = _feed(Pipeline(model, PipelineSettings(publish_mode="change")), "x", frames)
+    every = _feed(Pipeline(model, UNSMOOTHED), "x", frames)
+    changes = _feed(
+        Pipeline(model, PipelineSettings(smoothing=1, publish_mode="change")), "x", frames
+    )
     labels = [p.label for p in every]
     runs = [lab for i, lab in enumerate(labels) if i == 0 or lab != labels[i - 1]]
     assert [p.label for p in changes] == runs
@@ -197,6 +202,12 @@ def test_smoothing_and_publish_on_change(model: Model, motions: dict[str, Motion
     raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
     assert flips <= raw_flips
     assert smooth[-1].label == "sit"
+
+
+def test_smoothing_defaults_to_the_bundles(model: Model) -> None:
+    assert model.smoothing_windows == 5
+    assert Pipeline(model).smoothing == 5
+    assert Pipeline(model, UNSMOOTHED).smoothing == 1
 
 
 def test_window_must_match_the_bundle(model: Model) -> None:

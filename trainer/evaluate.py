@@ -161,8 +161,8 @@ def evaluate(
     model : Model
     items : sequence of LabelledFile
     settings : PipelineSettings, optional
-        Default: the bundle's window and hop, rejection on, no smoothing,
-        and room for every file as its own stream.
+        Default: the bundle's window, hop and smoothing, rejection on, and
+        room for every file as its own stream.
     motions : mapping of path -> Motion, optional
         Already loaded motions.
     """

@@ -106,6 +106,10 @@ class TrainConfig:
         heuristic's inverse width (< 1: wider; see docs/training.md).
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
+    smoothing_windows : int
+        The published label is the majority of a stream's last k windows
+        (recorded in the manifest; ``serve`` and ``evaluate`` use it unless
+        told otherwise; 1: none).
     seed : int
         Segment selection seed.
     n_jobs : int
@@ -125,6 +129,7 @@ class TrainConfig:
     gpdm_rounds: int = 100
     bc_width_scale: float = 0.25
     rejection_k: float = 5.0
+    smoothing_windows: int = 5
     seed: int = 0
     n_jobs: int = 1
     name: str = ""
@@ -148,7 +153,7 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        for name in ("max_frames", "gpdm_rounds", "n_jobs"):
+        for name in ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or (v < 1 and name != "n_jobs"):
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
@@ -400,6 +405,7 @@ def train(
         "spaces": list(models),
         "features": spec.to_dict(),
         "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
+        "smoothing_windows": cfg.smoothing_windows,
         "training": {
             "files": [str(it.path) for it in items],
             "n_files": len(items),

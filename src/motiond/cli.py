@@ -68,6 +68,7 @@ def _train_config(args: argparse.Namespace) -> Any:
         "window_seconds": args.window,
         "hop_seconds": args.hop,
         "rejection_k": args.rejection_k,
+        "smoothing_windows": args.smoothing,
         "name": args.name,
     }
     if args.config:
@@ -269,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--rejection-k", type=float, metavar="K", help="thresholds at mean + K std (5.0)"
     )
+    p.add_argument(
+        "--smoothing",
+        type=int,
+        metavar="K",
+        help="recommended smoothing: majority of a stream's last K windows (5)",
+    )
     p.add_argument("--name", help="model name in the manifest (default: the folder's name)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
     p.set_defaults(run=_cmd_train)
@@ -301,7 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="DIR", help="write confusion.png here")
     p.add_argument("--no-rejection", action="store_true", help="never predict unknown")
     p.add_argument(
-        "--smoothing", type=int, default=1, metavar="K", help="majority of the last K windows (1)"
+        "--smoothing",
+        type=int,
+        metavar="K",
+        help="majority of the last K windows (default: the bundle's; 1: none)",
     )
     p.set_defaults(run=_cmd_evaluate)
 
