@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
     margins: dict[str, list[tuple[bool, float, float, float]]] = {m: [] for m in modes}
     pooled = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
-    # The same windows' nearest class before rejection (rejection off).
+    # The same windows' own nearest class: no smoothing, no rejection.
     raw = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
     print(f"{'fold':<22} {'kind':<7} {'test':>4} " + " ".join(f"{m:>8}" for m in modes))
     for fold in folds:
@@ -183,7 +183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for kind in ("all", "subject", "trial"):
             print(f"{mode:<8} {kind:<8} {summary(pooled[mode][kind])}")
         for kind in ("all", "subject", "trial"):
-            print(f"{mode:<8} {kind:<8} {summary(raw[mode][kind])}  (rejection off)")
+            own = summary(raw[mode][kind])
+            print(f"{mode:<8} {kind:<8} {own}  (own window: no smoothing, no rejection)")
     for mode in modes:
         n, u = unseen[mode]
         known = pooled[mode]["all"]
@@ -209,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\n{mode}: pooled over all folds")
         print(classification_report(p.y_true, p.y_pred, CLASSES).format())
         r = raw[mode]["all"]
-        print(f"\n{mode}: pooled over all folds, rejection off")
+        print(f"\n{mode}: pooled over all folds, own windows (no smoothing, no rejection)")
         print(classification_report(r.y_true, r.y_pred, CLASSES).format())
     print(f"\ntotal {time.perf_counter() - t_start:.0f} s", file=sys.stderr)
     return 0
