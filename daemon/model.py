@@ -24,7 +24,7 @@ from motiond.errors import BundleError, MotiondError
 from motiond.models.bundle import npz_to_arrays, read_bundle, sha256_bytes
 from motiond.models.preprocess import Preprocessor
 from motiond.models.recognition import FeatureSpec, PrototypeMatcher
-from motiond.trainer.onnx_export import load_session, session_metadata
+from motiond.trainer.onnx_export import load_session, run_projection, session_metadata
 
 __all__ = [
     "MANIFEST_KIND",
@@ -121,9 +121,7 @@ class Model:
         -------
         (N, L, Q) float array
         """
-        x = np.ascontiguousarray(features, dtype=np.float32)
-        (out,) = self.session.run(None, {"features": x})
-        return np.asarray(out, dtype=np.float64)
+        return run_projection(self.session, features).astype(np.float64)
 
 
 def _fail(root: Path, what: str, exc: Exception | None = None) -> BundleError:

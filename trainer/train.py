@@ -61,7 +61,7 @@ from motiond.models.recognition import FeatureSpec, PrototypeMatcher, window_fea
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.loader import load_motion
-from motiond.trainer.onnx_export import build_projection_graph
+from motiond.trainer.onnx_export import build_projection_graph, load_session, run_projection
 
 __all__ = [
     "MODES",
@@ -415,19 +415,11 @@ def train(
             "config": asdict(cfg),
         },
     }
-    # Prototypes through the exported graph: the exact path the daemon runs.
-    partial = model_from_files(
-        Path(cfg.name or "bundle"),
-        {**manifest, "features": spec.to_dict()},
-        {
-            **files,
-            PROTOTYPES_FILE: _placeholder_prototypes(spec, len(models), manifest["latent_dims"]),
-        },
-        sha256="",
-    )
+    # Prototypes through the exported graph: the exact arithmetic the daemon runs.
+    session = load_session(graph)
     rows, labels, groups = [], [], []
     for it in items:
-        lat = partial.project(feats[it.path])
+        lat = run_projection(session, feats[it.path]).astype(np.float64)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it.path)
@@ -457,13 +449,6 @@ def train(
     }
     model = model_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
     return TrainedBundle(files, manifest, model, models, time.perf_counter() - t_start)
-
-
-def _placeholder_prototypes(spec: FeatureSpec, n_spaces: int, q: int) -> bytes:
-    """A one-prototype matcher, so the graph can be run before the prototypes exist."""
-    width = spec.width(n_spaces, q)
-    m = PrototypeMatcher().fit(np.zeros((1, width)), ["_"])
-    return arrays_to_npz(m.to_arrays())
 
 
 def train_bundle(
