@@ -314,7 +314,7 @@ class Pipeline:
         return block.seq > st.next_seq or new_rate or new_width
 
     def _admit(
-        self, block: FrameBlock, now: float, stats: BatchStats
+        self, block: FrameBlock, now: float, stats: BatchStats, restart: bool
     ) -> tuple[_Stream, NDArray[np.floating[Any]]]:
         """Checks that may reject the block, then its state changes; returns its frames."""
         st = self._streams.get(block.stream)
@@ -341,7 +341,6 @@ class Pipeline:
             if block.rate is not None and float(block.rate) != st.rate:
                 new_rate = float(block.rate)
                 self._check_rate(new_rate)
-            restart = self._restarts(block)
             stats.gaps += int(block.seq > st.next_seq)
             st.columns = new_cols
             st.width = expected
@@ -387,11 +386,12 @@ class Pipeline:
         frame_parts: list[NDArray[np.floating[Any]]] = []
         pending: set[str] = set()
         for block in blocks:
-            if block.stream in pending and self._restarts(block):
+            restart = self._restarts(block)
+            if restart and block.stream in pending:
                 preds += self._run(slot_parts, counts, frame_parts, stats)
                 slot_parts, counts, frame_parts, pending = [], [], [], set()
             try:
-                st, frames = self._admit(block, t, stats)
+                st, frames = self._admit(block, t, stats, restart)
             except _Reject as rej:
                 stats.rejected[rej.reason] += 1
                 stats.rejected_frames[rej.reason] += int(block.frames.shape[0])

@@ -533,7 +533,7 @@ class PrototypeMatcher:
     """
 
     normalization: str = "zscore"
-    rejection_k: float = 3.0
+    rejection_k: float = 5.0
     classes_: tuple[str, ...] = field(init=False, default=())
     center_: FloatArray = field(init=False, repr=False)
     scale_: FloatArray = field(init=False, repr=False)
