@@ -5,8 +5,11 @@ Side by side, for 1, 100 and 1000 concurrent streams of single-frame and
 ``motiond replay`` sends them):
 
 - **raw ceiling**: a bare PUSH -> PULL loop over 127.0.0.1 TCP that only
-  receives and ``decode_ingest``-s the same messages (frames/s): what the
-  transport and the decoder allow one Python process;
+  receives and msgpack-decodes the same messages (``msgpack.unpackb`` and a
+  view of the frames; frames/s): what the transport and the decoder allow
+  one Python process. Beside it, the same loop with the daemon's own
+  validation (``decode_ingest`` without the per-message finiteness check,
+  then ``reject_non_finite`` over each drained batch, as ``serve`` does);
 - **daemon, as fast as it takes them**: a sender process -> ``motiond serve``
   (a subprocess, so it has its own core) -> frames/s the daemon accepted
   (its ``motiond_frames_received_total``), from the first send to the last
@@ -210,9 +213,9 @@ class Sender:
 # ------------------------------------------------------------- raw ceiling
 
 
-def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int) -> float:
-    """Frames/s through a bare PULL socket and decode_ingest."""
-    from motiond.daemon.protocol import decode_ingest
+def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int, validate: bool) -> float:
+    """Frames/s through a bare PULL socket and msgpack decoding (``validate``: serve's checks)."""
+    from motiond.daemon.protocol import decode_ingest, reject_non_finite
 
     ctx = zmq.Context()
     pull = ctx.socket(zmq.PULL)
@@ -221,10 +224,10 @@ def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int) -> float:
     pull.setsockopt(zmq.MAXMSGSIZE, 1 << 20)
     pull.bind("tcp://127.0.0.1:*")
     endpoint = pull.getsockopt(zmq.LAST_ENDPOINT).decode()
-    out = sender.run("max", endpoint, "m", n_streams, n, k)
+    out = sender.run("max", endpoint, "v" if validate else "m", n_streams, n, k)
     total = n_streams * n
     got = 0
-    width = {}
+    width: dict[str, int] = {}
 
     def w(stream: str) -> int:
         return width.get(stream, 62)
@@ -234,15 +237,26 @@ def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int) -> float:
     while got < total:
         if not pull.poll(10_000):
             raise RuntimeError(f"raw ceiling: {got} of {total} frames came")
-        while True:
+        blocks = []
+        while len(blocks) < 4096:
             try:
                 raw = pull.recv(zmq.NOBLOCK)
             except zmq.Again:
                 break
             if not first:
                 first = time.monotonic()
-            block = decode_ingest(raw, width=w, max_frames=256, max_bytes=1 << 20)
-            got += block.n_frames
+            if validate:
+                blocks.append(
+                    decode_ingest(
+                        raw, width=w, max_frames=256, max_bytes=1 << 20, check_finite=False
+                    )
+                )
+            else:
+                msg = msgpack.unpackb(raw)
+                got += np.frombuffer(msg["frames"], dtype="<f4").size // 62
+        if validate:
+            kept, _ = reject_non_finite(blocks)
+            got += sum(b.n_frames for b in kept)
         last = time.monotonic()
     sender.result(out)
     pull.close()
@@ -352,6 +366,7 @@ class Row:
     streams: int
     k: int
     ceiling: float = 0.0
+    validated: float = 0.0
     daemon_max: float = 0.0
     offered: float = 0.0
     achieved: float = 0.0
@@ -493,7 +508,8 @@ def main() -> None:
                 row = Row(n_streams, k)
                 total = args.max_frames * (3 if k > 1 else 1)
                 per_stream = max(k, total // n_streams // k * k)
-                row.ceiling = raw_ceiling(sender, n_streams, per_stream, k)
+                row.ceiling = raw_ceiling(sender, n_streams, per_stream, k, validate=False)
+                row.validated = raw_ceiling(sender, n_streams, per_stream, k, validate=True)
                 daemon = Daemon(bundle)
                 try:
                     rss0 = daemon.rss_kb()
@@ -525,7 +541,8 @@ def main() -> None:
     print(f"real-time runs: {args.duration:g} s; throughput runs: {args.max_frames:,} frames (K=1)")
     print()
     head = (
-        "| streams | K | raw ceiling frames/s | daemon max frames/s | real time: offered | "
+        "| streams | K | raw ceiling frames/s | + validation frames/s | daemon max frames/s | "
+        "daemon / ceiling | real time: offered | "
         "achieved frames/s | p50 ms | p99 ms | daemon p99 <= ms | sender lag p99 ms | "
         "predictions | RSS KiB/stream |"
     )
@@ -533,7 +550,8 @@ def main() -> None:
     print("|" + "---|" * (head.count("|") - 1))
     for r in rows:
         print(
-            f"| {r.streams} | {r.k} | {r.ceiling:,.0f} | {r.daemon_max:,.0f} | {r.offered:,.0f} | "
+            f"| {r.streams} | {r.k} | {r.ceiling:,.0f} | {r.validated:,.0f} | "
+            f"{r.daemon_max:,.0f} | {r.daemon_max / r.ceiling:.2f} | {r.offered:,.0f} | "
             f"{r.achieved:,.0f} | {r.p50:.2f} | {r.p99:.2f} | {r.daemon_p99 * 1e3:g} | "
             f"{r.lag99:.1f} | {r.predictions:,} | {r.kb_per_stream:.1f} |"
         )

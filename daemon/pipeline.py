@@ -66,6 +66,9 @@ __all__ = ["MAX_STREAM_RATE", "MIN_STREAM_RATE", "BatchStats", "Pipeline", "Pipe
 #: stream (its memory) grows past what a shared daemon should hold for a client.
 MIN_STREAM_RATE = 10.0
 MAX_STREAM_RATE = 1000.0
+# Distinct declared channel lists whose column maps are kept.
+_COLUMN_MAPS = 256
+_UNSEEN: Any = object()
 
 
 @dataclass(frozen=True)
@@ -204,6 +207,7 @@ class Pipeline:
         self._free: list[int] = []
         self._next_slot = 0
         self._slot_stream: dict[int, str] = {}
+        self._column_maps: dict[tuple[str, ...], IntArray | None] = {}
         # Preprocessed frames per slot since its stream started (window time spans).
         self._n_out: IntArray = np.zeros(64, dtype=np.intp)
 
@@ -225,7 +229,19 @@ class Pipeline:
 
     def _columns(self, block: FrameBlock) -> IntArray | None:
         assert block.channels is not None
-        index = {c: i for i, c in enumerate(block.channels)}
+        # Streams declaring the same channels share one column map, so a batch of
+        # them is reordered by one selection (_Parts.model_order).
+        known = self._column_maps.get(block.channels, _UNSEEN)
+        if known is not _UNSEEN:
+            return known
+        cols = self._column_map(block.channels)
+        if len(self._column_maps) >= _COLUMN_MAPS:
+            self._column_maps.clear()  # a bound on what clients can make us keep
+        self._column_maps[block.channels] = cols
+        return cols
+
+    def _column_map(self, channels: tuple[str, ...]) -> IntArray | None:
+        index = {c: i for i, c in enumerate(channels)}
         missing = [c for c in self.model.channels if c not in index]
         if missing:
             raise _Reject(
@@ -234,7 +250,7 @@ class Pipeline:
                 f"(first: {missing[:3]}); send every channel listed in the bundle's manifest",
             )
         cols = np.array([index[c] for c in self.model.channels], dtype=np.intp)
-        if len(block.channels) == len(cols) and (cols == np.arange(len(cols))).all():
+        if len(channels) == len(cols) and (cols == np.arange(len(cols))).all():
             return None
         return cols
 
@@ -316,7 +332,7 @@ class Pipeline:
     def _admit(
         self, block: FrameBlock, now: float, stats: BatchStats, restart: bool
     ) -> tuple[_Stream, NDArray[np.floating[Any]]]:
-        """Checks that may reject the block, then its state changes; returns its frames."""
+        """Checks that may reject the block, then its state changes; returns its raw frames."""
         st = self._streams.get(block.stream)
         frames = block.frames
         declared = len(block.channels) if block.channels is not None else None
@@ -349,8 +365,6 @@ class Pipeline:
                 self._restart(st, block)
         st.next_seq = block.seq + 1
         st.last_seen = now
-        if st.columns is not None:
-            frames = frames[:, st.columns]
         return st, frames
 
     def process(
@@ -381,15 +395,33 @@ class Pipeline:
         stats = BatchStats()
         errors: list[ErrorEvent] = []
         preds: list[Prediction] = []
-        slot_parts: list[int] = []
-        counts: list[int] = []
-        frame_parts: list[NDArray[np.floating[Any]]] = []
+        parts = _Parts()
         pending: set[str] = set()
+        streams = self._streams
         for block in blocks:
+            st = streams.get(block.stream)
+            frames = block.frames
+            if (
+                st is not None
+                and block.seq == st.next_seq
+                and block.channels is None
+                and block.rate is None
+                and frames.ndim == 2
+                and frames.shape[1] == st.width
+            ):
+                # The common block: the stream's next message, nothing declared. No check
+                # can refuse it and nothing restarts: _admit's bookkeeping, inline.
+                st.next_seq += 1
+                st.last_seen = t
+                k = frames.shape[0]
+                st.n_raw += k
+                parts.add(st.slot, k, frames, st.columns)
+                pending.add(block.stream)
+                continue
             restart = self._restarts(block)
             if restart and block.stream in pending:
-                preds += self._run(slot_parts, counts, frame_parts, stats)
-                slot_parts, counts, frame_parts, pending = [], [], [], set()
+                preds += self._run(parts, stats)
+                parts, pending = _Parts(), set()
             try:
                 st, frames = self._admit(block, t, stats, restart)
             except _Reject as rej:
@@ -399,30 +431,24 @@ class Pipeline:
                     stats.refused_streams += 1
                 errors.append(ErrorEvent(block.stream, rej.reason, rej.detail, block.seq))
                 continue
-            stats.messages += 1
-            stats.frames += frames.shape[0]
             st.n_raw += frames.shape[0]
-            slot_parts.append(st.slot)
-            counts.append(frames.shape[0])
-            frame_parts.append(frames)
+            parts.add(st.slot, frames.shape[0], frames, st.columns)
             pending.add(block.stream)
-        preds += self._run(slot_parts, counts, frame_parts, stats)
+        preds += self._run(parts, stats)
         return preds, errors, stats
 
-    def _run(
-        self,
-        slot_parts: list[int],
-        counts: list[int],
-        frame_parts: list[NDArray[np.floating[Any]]],
-        stats: BatchStats,
-    ) -> list[Prediction]:
+    def _run(self, parts: _Parts, stats: BatchStats) -> list[Prediction]:
         """Preprocess, project, window and classify admitted frames of many streams."""
-        if not frame_parts:
+        if not parts.frames:
             return []
+        stats.messages += len(parts.slots)
+        stats.frames += parts.n_frames
         # One array per batch, not per message: single-frame messages make
         # per-block numpy calls the dominant cost.
-        slots = np.repeat(np.array(slot_parts, dtype=np.intp), counts)
-        raw = np.concatenate(frame_parts).astype(np.float64, copy=False)
+        slots = np.array(parts.slots, dtype=np.intp)
+        if parts.n_frames != slots.size:
+            slots = np.repeat(slots, parts.counts)
+        raw = parts.model_order(len(self.model.channels))
         out_slots, feats = self._prep.update(slots, raw)
         if out_slots.size == 0:
             return []
@@ -528,6 +554,46 @@ class Pipeline:
             preds = self._classify(slots[rows], ends[rows], sums, stats)
         self.close(stream)
         return preds, stats
+
+
+class _Parts:
+    """Admitted blocks of one pipeline run, kept as lists until one concatenation."""
+
+    __slots__ = ("columns", "counts", "frames", "n_frames", "slots")
+
+    def __init__(self) -> None:
+        self.slots: list[int] = []
+        self.counts: list[int] = []
+        self.frames: list[NDArray[np.floating[Any]]] = []
+        # Per block, its stream's map declared -> model columns (None: model order);
+        # streams declaring the same channels share one array (Pipeline._columns).
+        self.columns: list[IntArray | None] = []
+        self.n_frames = 0
+
+    def add(
+        self, slot: int, k: int, frames: NDArray[np.floating[Any]], columns: IntArray | None
+    ) -> None:
+        self.slots.append(slot)
+        self.counts.append(k)
+        self.frames.append(frames)
+        self.columns.append(columns)
+        self.n_frames += k
+
+    def model_order(self, width: int) -> NDArray[np.float64]:
+        """(N, D) float64: every block's frames in the model's channel order, stacked."""
+        first = self.columns[0]
+        if all(c is first for c in self.columns):
+            # One layout for all (the usual case): one concatenation, one column selection.
+            raw = np.concatenate(self.frames)
+            if first is not None:
+                raw = raw[:, first]
+            return raw.astype(np.float64, copy=False)
+        out = np.empty((self.n_frames, width))
+        start = 0
+        for frames, cols, k in zip(self.frames, self.columns, self.counts, strict=True):
+            out[start : start + k] = frames if cols is None else frames[:, cols]
+            start += k
+        return out
 
 
 class _Reject(Exception):

@@ -28,7 +28,7 @@ import math
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final, TypeGuard
+from typing import Any, Final, NoReturn, TypeGuard, cast
 
 import msgpack
 import numpy as np
@@ -59,6 +59,7 @@ __all__ = [
     "is_valid_stream",
     "motion_topic",
     "new_session_id",
+    "reject_non_finite",
 ]
 
 PROTOCOL_VERSION: Final = 1
@@ -152,9 +153,12 @@ class IngestError(FrameError):
         return ErrorEvent(stream=self.stream, reason=self.reason, detail=self.detail, seq=self.seq)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(slots=True, eq=False)
 class FrameBlock:
     """One validated ingest message: K consecutive frames of one stream.
+
+    Treat it as read-only (not frozen: a frozen dataclass costs several times
+    as much to build, and one is built per message).
 
     Attributes
     ----------
@@ -268,6 +272,7 @@ def decode_ingest(
     width: Callable[[str], int],
     max_frames: int,
     max_bytes: int | None = None,
+    check_finite: bool = True,
 ) -> FrameBlock:
     """Validate and decode one ingest message.
 
@@ -284,6 +289,11 @@ def decode_ingest(
     max_bytes : int, optional
         Most bytes one message may have (``oversized`` above); None skips the
         check (ZMQ_MAXMSGSIZE already bounds it on the socket).
+    check_finite : bool
+        Refuse NaN and inf values here (default). A caller decoding many
+        messages passes False and runs :func:`reject_non_finite` once over
+        all of them, which costs one pass over a batch instead of numpy
+        calls per message.
 
     Returns
     -------
@@ -303,10 +313,66 @@ def decode_ingest(
             "send fewer frames per message",
         )
     msg = _unpack(raw, "message")
-    if not isinstance(msg, dict):
+    if type(msg) is not dict:
         raise IngestError(UNDECODABLE, f"message must be a msgpack map, got {_kind(msg)}")
-    # Read the stream and seq first, only to attribute any later rejection.
+    stream = msg.get("stream")
+    seq = msg.get("seq")
+    t = msg.get("t")
+    payload = msg.get("frames")
+    # The common message in exact types, checked inline (this runs per frame
+    # for single-frame streams); anything else takes the path that says what
+    # is wrong. msgpack yields exactly int/float/str/bytes, and bool is not int.
+    if not (
+        type(msg.get("v")) is int
+        and msg["v"] == PROTOCOL_VERSION
+        and type(stream) is str
+        and 0 < len(stream) <= MAX_STREAM_ID
+        and "/" not in stream
+        and stream.isprintable()
+        and type(seq) is int
+        and seq >= 0
+        and (type(t) is float or type(t) is int)
+        and math.isfinite(t)
+        and type(payload) is bytes
+    ):
+        _refuse_header(msg)
+    stream, seq, payload = cast(str, stream), cast(int, seq), cast(bytes, payload)
+    channels = msg.get("channels")
+    rate = msg.get("rate")
+    if channels is not None or rate is not None:
+        channels, rate = _declaration(channels, rate, stream, seq)
+    d = len(channels) if channels is not None else width(stream)
+    row = 4 * d
+    if not payload or len(payload) % row:
+        raise IngestError(
+            WRONG_SIZE,
+            f"'frames' has {len(payload)} bytes: expected a positive multiple of {row} "
+            f"(K frames of D={d} float32 values)"
+            + ("" if channels is not None else "; declare 'channels' if D differs"),
+            stream=stream,
+            seq=seq,
+        )
+    k = len(payload) // row
+    if k > max_frames:
+        raise IngestError(
+            TOO_MANY_FRAMES,
+            f"message has {k} frames, more than the limit of {max_frames}; split it",
+            stream=stream,
+            seq=seq,
+        )
+    frames: NDArray[np.float32] = np.ndarray((k, d), _LE_FLOAT32, payload)
+    block = FrameBlock(stream, seq, float(t), frames, channels, rate)
+    if check_finite:
+        err = _non_finite(block)
+        if err is not None:
+            raise err
+    return block
+
+
+def _refuse_header(msg: dict[Any, Any]) -> NoReturn:
+    """Raise the error of a message whose v, stream, seq, t or frames is not as required."""
     raw_stream, raw_seq = msg.get("stream"), msg.get("seq")
+    # Read the stream and seq first, only to attribute the rejection.
     stream = raw_stream if is_valid_stream(raw_stream) else None
     seq = raw_seq if _is_int(raw_seq) and raw_seq >= 0 else None
 
@@ -327,24 +393,29 @@ def decode_ingest(
             check_stream_id(raw_stream)
         except IngestError as err:
             raise fail(BAD_TYPE, err.detail) from None
-    assert stream is not None
     if seq is None:
         raise fail(BAD_TYPE, f"'seq' must be an integer >= 0, got {_show(raw_seq)}")
     raw_t = msg.get("t")
     if not _is_number(raw_t):
         raise fail(BAD_TYPE, f"'t' must be a number of seconds, got {_show(raw_t)}")
-    t = float(raw_t)
-    if not math.isfinite(t):
-        raise fail(NON_FINITE, f"'t' must be finite, got {t}")
+    if not math.isfinite(raw_t):
+        raise fail(NON_FINITE, f"'t' must be finite, got {float(raw_t)}")
     payload = msg.get("frames")
-    if not isinstance(payload, bytes):
-        raise fail(
-            BAD_TYPE,
-            f"'frames' must be msgpack bin (K*D little-endian float32), got {_kind(payload)}; "
-            "pack with use_bin_type=True",
-        )
+    raise fail(
+        BAD_TYPE,
+        f"'frames' must be msgpack bin (K*D little-endian float32), got {_kind(payload)}; "
+        "pack with use_bin_type=True",
+    )
 
-    channels = msg.get("channels")
+
+def _declaration(
+    channels: Any, rate: Any, stream: str, seq: int
+) -> tuple[tuple[str, ...] | None, float | None]:
+    """The checked ``channels`` and ``rate`` of a message that declares either."""
+
+    def fail(reason: str, detail: str) -> IngestError:
+        return IngestError(reason, detail, stream=stream, seq=seq)
+
     if channels is not None:
         if not isinstance(channels, list) or not all(isinstance(c, str) for c in channels):
             raise fail(BAD_TYPE, f"'channels' must be a list of strings, got {_show(channels)}")
@@ -357,46 +428,71 @@ def decode_ingest(
             dupes = sorted({c for c in channels if channels.count(c) > 1})
             raise fail(BAD_CHANNELS, f"duplicate channel names {_show(dupes)}")
         channels = tuple(channels)
-    rate = msg.get("rate")
     if rate is not None:
         if not _is_number(rate):
             raise fail(BAD_TYPE, f"'rate' must be a number of Hz, got {_show(rate)}")
         rate = float(rate)
         if not (math.isfinite(rate) and rate > 0):
             raise fail(BAD_RATE, f"'rate' must be a finite number of Hz > 0, got {rate}")
+    return channels, rate
 
-    d = len(channels) if channels is not None else width(stream)
-    row = 4 * d
-    if not payload or len(payload) % row:
-        raise fail(
-            WRONG_SIZE,
-            f"'frames' has {len(payload)} bytes: expected a positive multiple of {row} "
-            f"(K frames of D={d} float32 values)"
-            + ("" if channels is not None else "; declare 'channels' if D differs"),
-        )
-    k = len(payload) // row
-    if k > max_frames:
-        raise fail(
-            TOO_MANY_FRAMES,
-            f"message has {k} frames, more than the limit of {max_frames}; split it",
-        )
-    frames = np.frombuffer(payload, dtype=_LE_FLOAT32).reshape(k, d)
+
+def _non_finite(block: FrameBlock) -> IngestError | None:
+    """The ``non_finite`` error of a block holding NaN or inf, or None."""
+    frames = block.frames
     # A float64 sum is NaN or inf exactly when some value is: float32 values
     # cannot overflow it, and it needs no (K, D) temporary as isfinite does.
-    if not math.isfinite(float(frames.sum(dtype=np.float64))):
-        row_i, col_i = np.argwhere(~np.isfinite(frames))[0]
-        raise fail(
-            NON_FINITE,
-            f"frame {row_i} value {col_i} is {frames[row_i, col_i]}: every value must be finite",
-        )
-    return FrameBlock(
-        stream=stream,
-        seq=seq,
-        time=t,
-        frames=frames.astype(np.float32, copy=False),
-        channels=channels,
-        rate=rate,
+    if math.isfinite(float(frames.sum(dtype=np.float64))):
+        return None
+    row_i, col_i = np.argwhere(~np.isfinite(frames))[0]
+    return IngestError(
+        NON_FINITE,
+        f"frame {row_i} value {col_i} is {frames[row_i, col_i]}: every value must be finite",
+        stream=block.stream,
+        seq=block.seq,
     )
+
+
+def reject_non_finite(blocks: Sequence[FrameBlock]) -> tuple[list[FrameBlock], list[IngestError]]:
+    """Split blocks decoded with ``check_finite=False`` into finite ones and rejections.
+
+    One float64 sum per distinct frame width over all blocks of that width
+    (one concatenation), then, only when it is not finite, one check per
+    block of that width: what ``decode_ingest(check_finite=True)`` would do
+    per message, for the cost of a pass over the batch.
+
+    Parameters
+    ----------
+    blocks : sequence of FrameBlock
+
+    Returns
+    -------
+    finite : list of FrameBlock
+        In their order.
+    errors : list of IngestError
+        ``non_finite``, one per refused block, in their order.
+    """
+    by_width: dict[int, list[FrameBlock]] = {}
+    for b in blocks:
+        by_width.setdefault(b.frames.shape[1], []).append(b)
+    suspects: list[FrameBlock] = []
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: NaN, as intended
+        for group in by_width.values():
+            values = (
+                group[0].frames if len(group) == 1 else np.concatenate([b.frames for b in group])
+            )
+            if not math.isfinite(float(values.sum(dtype=np.float64))):
+                suspects += group
+    if not suspects:
+        return list(blocks), []
+    refused: dict[int, IngestError] = {}
+    for b in suspects:
+        err = _non_finite(b)
+        if err is not None:
+            refused[id(b)] = err
+    return [b for b in blocks if id(b) not in refused], [
+        refused[id(b)] for b in blocks if id(b) in refused
+    ]
 
 
 def encode_ingest(

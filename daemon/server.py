@@ -65,6 +65,7 @@ from motiond.daemon.protocol import (
     encode_prediction,
     encode_status,
     new_session_id,
+    reject_non_finite,
 )
 from motiond.daemon.security import (
     HandshakeMonitor,
@@ -251,6 +252,8 @@ class _Batch:
     # blocks that declare channels or rate, and streams whose width they may change
     declaring: list[FrameBlock] = field(default_factory=list)
     unsettled: set[str] = field(default_factory=set)
+    # decode_ingest's width callback, bound to this batch (made once, not per message)
+    width: Callable[[str], int] | None = None
 
     def __bool__(self) -> bool:
         return self.messages > 0
@@ -533,15 +536,17 @@ class Server:
 
     def _accept(self, raw: bytes, arrival: float, batch: _Batch) -> _Batch:
         """Decode one message into ``batch`` (processing the batch first when needed)."""
-        max_frames = self.config.max_frames_per_message
-        max_bytes = self.config.max_message_bytes
         for _ in range(2):
+            if batch.width is None:
+                batch.width = partial(self._width, batch)
             try:
+                # Finiteness is checked once per batch (_process), not per message.
                 block = decode_ingest(
                     raw,
-                    width=partial(self._width, batch),
-                    max_frames=max_frames,
-                    max_bytes=max_bytes,
+                    width=batch.width,
+                    max_frames=self.config.max_frames_per_message,
+                    max_bytes=self.config.max_message_bytes,
+                    check_finite=False,
                 )
             except _FlushFirst:
                 self._process(batch)
@@ -557,9 +562,14 @@ class Server:
                 self._log_exception("message", "unexpected error decoding a message; dropped")
                 return batch
             # (A gap or a new rate inside one batch is the pipeline's to split.)
-            block = self._redeclare(block)
+            if self._carry:
+                block = self._redeclare(block)
             batch.messages += 1
-            self._add(block, arrival, batch)
+            if block.channels is not None or block.rate is not None:
+                self._declares(block, batch)
+            batch.blocks.append(block)
+            batch.decoded_frames += block.frames.shape[0]
+            batch.arrival[block.stream] = arrival
             return batch
         raise AssertionError("decode needed two flushes")  # pragma: no cover
 
@@ -570,7 +580,7 @@ class Server:
         stream's width, or not (the pipeline may reject it): the pipeline
         must decide first, so the batch so far is processed (``_FlushFirst``).
         """
-        if stream in batch.unsettled:
+        if batch.unsettled and stream in batch.unsettled:
             raise _FlushFirst
         declared = self._carry.get(stream) if self._carry else None
         if declared is not None and declared.channels is not None:
@@ -580,7 +590,7 @@ class Server:
 
     def _redeclare(self, block: FrameBlock) -> FrameBlock:
         """A stream's first message since a reload: what it declared before, added."""
-        if not self._carry or block.stream not in self._carry:
+        if block.stream not in self._carry:
             return block
         old = self._carry.pop(block.stream)
         return replace(
@@ -589,18 +599,15 @@ class Server:
             rate=block.rate if block.rate is not None else old.rate,
         )
 
-    def _add(self, block: FrameBlock, arrival: float, batch: _Batch) -> None:
+    def _declares(self, block: FrameBlock, batch: _Batch) -> None:
+        """Note a block that declares channels or rate (it may change its stream's width)."""
         assert self.pipeline is not None
-        if block.channels is not None or block.rate is not None:
-            batch.declaring.append(block)
-            if block.channels is not None and (
-                block.stream in batch.unsettled
-                or len(block.channels) != self.pipeline.width(block.stream)
-            ):
-                batch.unsettled.add(block.stream)
-        batch.blocks.append(block)
-        batch.decoded_frames += block.n_frames
-        batch.arrival[block.stream] = arrival
+        batch.declaring.append(block)
+        if block.channels is not None and (
+            block.stream in batch.unsettled
+            or len(block.channels) != self.pipeline.width(block.stream)
+        ):
+            batch.unsettled.add(block.stream)
 
     def _process(self, batch: _Batch) -> None:
         """One pipeline call for the batch; publish and count what it gave."""
@@ -616,9 +623,13 @@ class Server:
                 self._publish(encode_error(err.event(), session=self.session), "error")
                 if log.isEnabledFor(logging.DEBUG):
                     log.debug("rejected a message of stream %s: %s", err.stream, err)
-            if batch.blocks:
+            blocks, non_finite = reject_non_finite(batch.blocks)
+            for err in non_finite:
+                metrics.rejected(err.reason)
+                self._publish(encode_error(err.event(), session=self.session), "error")
+            if blocks:
                 assert self.pipeline is not None
-                preds, errors, stats = self.pipeline.process(batch.blocks, now=self.clock())
+                preds, errors, stats = self.pipeline.process(blocks, now=self.clock())
                 self._publish_results(preds, errors, stats, batch)
                 if batch.declaring:
                     self._remember(batch.declaring, errors)

@@ -122,6 +122,38 @@ def test_declared_channels_are_mapped(model: Model, motions: dict[str, Motion]) 
     np.testing.assert_allclose([p.distance for p in got], [p.distance for p in ref], rtol=1e-5)
 
 
+def test_streams_of_different_channel_layouts_in_one_call(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    ref = _feed(Pipeline(model), "ref", _model_frames(model, golf))
+    full = golf.frames.astype(np.float32)
+    order = np.random.default_rng(0).permutation(len(golf.channels))
+    layouts = {
+        "model": (_model_frames(model, golf), None),
+        "file": (full, tuple(golf.channels)),
+        "file-too": (full, tuple(golf.channels)),
+        "shuffled": (full[:, order], tuple(golf.channels[i] for i in order)),
+    }
+    pipe = Pipeline(model)
+    got: dict[str, list] = {k: [] for k in layouts}
+    for t in range(0, len(full), 3):
+        blocks = [
+            FrameBlock(k, t // 3, t / 120, f[t : t + 3], ch if t == 0 else None, None)
+            for k, (f, ch) in layouts.items()
+        ]
+        preds, errors, _ = pipe.process(blocks)
+        assert errors == []
+        for p in preds:
+            got[p.stream].append(p)
+    for k in layouts:
+        got[k] += pipe.flush(k)[0]
+        assert [p.label for p in got[k]] == [p.label for p in ref], k
+        np.testing.assert_allclose(
+            [p.distance for p in got[k]], [p.distance for p in ref], rtol=1e-5
+        )
+
+
 def test_bad_blocks_are_rejected_without_touching_any_stream(
     model: Model, motions: dict[str, Motion]
 ) -> None:

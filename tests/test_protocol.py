@@ -158,6 +158,40 @@ def test_rejections(reason: str, raw: bytes, kw: dict[str, Any]) -> None:
     assert reason in p.DECODE_REASONS
 
 
+@given(
+    widths=st.lists(st.sampled_from([2, 3, 5]), min_size=1, max_size=12),
+    bad=st.lists(st.tuples(st.integers(0, 11), st.sampled_from([math.nan, math.inf, -math.inf]))),
+)
+@settings(max_examples=80, deadline=None)
+def test_batch_finiteness_equals_the_per_message_check(
+    widths: list[int], bad: list[tuple[int, float]]
+) -> None:
+    raws, blocks = [], []
+    for i, d in enumerate(widths):
+        f = frames(k=1 + i % 3, d=d).copy()
+        for j, value in bad:
+            if j == i:
+                f.flat[(j * 7) % f.size] = value
+        raws.append((pack(good(seq=i, frames=f.tobytes())), d))
+        # With the per-message check off, as serve decodes.
+        blocks.append(
+            p.decode_ingest(raws[-1][0], width=lambda s, d=d: d, max_frames=4, check_finite=False)
+        )
+    refused: list[p.IngestError] = []  # what the per-message check refuses
+    for raw, d in raws:
+        try:
+            p.decode_ingest(raw, width=lambda s, d=d: d, max_frames=4)
+        except p.IngestError as err:
+            refused.append(err)
+    assert all(err.reason == "non_finite" for err in refused)
+    per_message = [err.seq for err in refused]
+    kept, errors = p.reject_non_finite(blocks)
+    assert [b.seq for b in kept] == [b.seq for b in blocks if b.seq not in per_message]
+    assert [e.seq for e in errors] == per_message
+    assert all(e.reason == "non_finite" and e.stream == "s1" for e in errors)
+    assert len(per_message) == len({j for j, _ in bad if j < len(widths)})
+
+
 def test_every_decode_reason_is_exercised() -> None:
     assert {r for r, _, _ in REJECTIONS} == set(p.DECODE_REASONS)
 
