@@ -510,15 +510,18 @@ class Server:
         while active and received < MAX_BATCH_MESSAGES and batch.decoded_frames < cap_frames:
             for sock in list(active):
                 try:
-                    raw = sock.recv(zmq.NOBLOCK)
+                    # A Frame says whether more parts follow: getsockopt(RCVMORE) per
+                    # message would cost twice the receive itself.
+                    frame = sock.recv(zmq.NOBLOCK, copy=False)
                 except zmq.Again:
                     active.remove(sock)
                     continue
                 arrival = time.perf_counter()
                 received += 1
                 parts = 1
-                while sock.get(zmq.RCVMORE):
-                    sock.recv()
+                more = frame.more
+                while more:
+                    more = sock.recv(copy=False).more
                     parts += 1
                 if parts > 1:
                     batch.messages += 1
@@ -530,7 +533,7 @@ class Server:
                         )
                     )
                     continue
-                batch = self._accept(raw, arrival, batch)
+                batch = self._accept(frame.bytes, arrival, batch)
         self._process(batch)
         return received
 
