@@ -39,6 +39,7 @@ import time  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 from motiond.daemon.pipeline import PipelineSettings  # noqa: E402
 from motiond.data import data_root, read_index  # noqa: E402
@@ -97,8 +98,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="never train class X; its windows measure rejection (repeatable)",
     )
     parser.add_argument("--bc-width-scale", type=float, default=None, help="GPDM setting")
+    parser.add_argument(
+        "--centres",
+        default=None,
+        help="comma-separated projection_centres values, each a variant of every mode "
+        "sharing its GPDM fits (default: the training default only)",
+    )
     args = parser.parse_args(argv)
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
+    centres = [int(c) for c in args.centres.split(",")] if args.centres else [None]
+    # Variant name -> (mode, projection_centres): one column per variant.
+    variants = {(m if c is None else f"{m}/c{c}"): (m, c) for m in mode_names for c in centres}
+    modes = list(variants)
 
     t_start = time.perf_counter()
     cmu = (args.data or data_root()) / "cmu"
@@ -114,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.max_frames} frames; rejection {'off' if args.no_rejection else 'on'}",
         flush=True,
     )
-    caches: dict[str, dict] = {m: {} for m in modes}
+    caches: dict[str, dict] = {m: {} for m in mode_names}
     excluded = set(args.exclude_class)
     unseen = {m: [0, 0] for m in modes}  # windows of excluded classes, of which unknown
     # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
@@ -130,15 +141,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         test_items: list[LabelledFile] = [items[f] for f in fold.test_files]
         accs = []
         for mode in modes:
-            extra = {} if args.bc_width_scale is None else {"bc_width_scale": args.bc_width_scale}
+            extra: dict[str, Any] = {}
+            if args.bc_width_scale is not None:
+                extra["bc_width_scale"] = args.bc_width_scale
+            base_mode, n_centres = variants[mode]
+            if n_centres is not None:
+                extra["projection_centres"] = n_centres
             cfg = TrainConfig(
-                mode=mode,
+                mode=base_mode,
                 gpdm_rounds=args.rounds,
                 max_frames=args.max_frames,
                 n_jobs=args.jobs,
                 **extra,
             )
-            trained = train(train_items, cfg, motions=motions, model_cache=caches[mode])
+            trained = train(train_items, cfg, motions=motions, model_cache=caches[base_mode])
             settings = PipelineSettings(
                 max_streams=len(test_items) + 1, rejection=not args.no_rejection
             )

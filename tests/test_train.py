@@ -183,6 +183,41 @@ def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
     assert z.shape[1] == m.prototypes_.shape[1]
 
 
+def test_reduced_projection_is_what_the_bundle_runs(quick: tuple) -> None:
+    items, full = quick
+    cfg = TrainConfig(gpdm_rounds=3, max_frames=100, projection_centres=30)
+    trained = train(items[:-1], cfg, model_cache={})
+    model = trained.model
+    report = trained.manifest["training"]["centres"]
+    assert set(report) == set(model.spaces)
+    assert all(r["before"] > r["after"] == 30 for r in report.values())
+    assert all(0 < r["rms_error"] <= r["max_error"] < 1 for r in report.values())
+    assert json.loads(model.session.get_modelmeta().custom_metadata_map["motiond.centres"]) == [
+        30
+    ] * len(model.spaces)
+    # The graph is the reduced numpy map, on frames of a trial not trained on.
+    feats = model.preprocessor.features(load_motion(items[-1].path))
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    got = model.project(feats)
+    for i, space in enumerate(model.spaces):
+        ref = trained.class_models[space].project(z)
+        np.testing.assert_allclose(got[:, i], ref, atol=1e-4 * max(np.abs(ref).max(), 1.0))
+        # ... and close to the full map, as the manifest says.
+        whole = full.class_models[space].project(z)
+        rms = np.sqrt(np.mean((got[:, i] - whole) ** 2)) / whole.std()
+        assert rms < 0.1, (space, rms)
+    # Prototypes come from the reduced graph: training windows still sit at distance 0.
+    first = items[0]
+    sums = window_sums(
+        model.project(model.preprocessor.features(load_motion(first.path))),
+        model.spec.window,
+        trained.manifest["prototype_hop_frames"],
+    )
+    d = model.matcher.class_distances(window_features(model.spec, sums))
+    np.testing.assert_allclose(d[:, model.matcher.classes_.index(first.label)], 0.0, atol=1e-2)
+    assert trained.manifest["training"]["config"]["projection_centres"] == 30
+
+
 def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "walk"])
     cfg = TrainConfig(mode="paper", gpdm_rounds=3, max_frames=100)

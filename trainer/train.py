@@ -58,6 +58,7 @@ from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.motion import Motion
 from motiond.models.preprocess import Preprocessor
 from motiond.models.recognition import FeatureSpec, PrototypeMatcher, window_features, window_sums
+from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.loader import load_motion
@@ -77,6 +78,10 @@ __all__ = [
 logger = logging.getLogger("motiond.trainer.train")
 
 MODES = ("motiond", "paper")
+#: Default of ``TrainConfig.projection_centres`` (docs/training.md says why).
+PROJECTION_CENTRES = 200
+# Most poses the reduced projections are fitted on (an even subsample beyond).
+_REDUCE_FIT_POSES = 20_000
 SKELETON_LABEL = "skeleton"
 SHARED_SPACE = "shared"
 #: Suffixes of motion files found in class folders.
@@ -104,6 +109,9 @@ class TrainConfig:
     bc_width_scale : float
         Width of the back-constraint pose kernel as a multiple of the median
         heuristic's inverse width (< 1: wider; see docs/training.md).
+    projection_centres : int
+        Most back-constraint centres per class in the exported projection
+        (:func:`~motiond.trainer.centres.reduce_centres`; 0: all of them).
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
     smoothing_windows : int
@@ -128,6 +136,7 @@ class TrainConfig:
     max_frames: int = 400
     gpdm_rounds: int = 100
     bc_width_scale: float = 0.25
+    projection_centres: int = PROJECTION_CENTRES
     rejection_k: float = 5.0
     smoothing_windows: int = 5
     seed: int = 0
@@ -153,9 +162,11 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        for name in ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows"):
+        counts = ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows", "projection_centres")
+        for name in counts:
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or (v < 1 and name != "n_jobs"):
+            low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
 
     @property
@@ -373,6 +384,9 @@ def train(
             if model_cache is not None:
                 model_cache[keys[space]] = fitted.models[space]
     models = {space: models[space] for space in by_space}
+    reductions: dict[str, dict[str, Any]] = {}
+    if cfg.projection_centres:
+        models, reductions = _reduce(models, prep, feats, cfg.projection_centres)
     graph = build_projection_graph(prep, models).SerializeToString()
 
     spec = cfg.feature_spec()
@@ -412,6 +426,7 @@ def train(
             "frames": int(sum(_motion_frames(m) for m in ordered)),
             "feature_frames": int(sum(f.shape[0] for f in feats.values())),
             "fits": fit_summary,
+            "centres": reductions,
             "config": asdict(cfg),
         },
     }
@@ -449,6 +464,37 @@ def train(
     }
     model = model_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
     return TrainedBundle(files, manifest, model, models, time.perf_counter() - t_start)
+
+
+def _reduce(
+    models: dict[str, GPDM],
+    prep: Preprocessor,
+    feats: Mapping[Path, np.ndarray],
+    max_centres: int,
+) -> tuple[dict[str, GPDM], dict[str, dict[str, Any]]]:
+    """Every space's projection on at most ``max_centres`` centres (fitted on all frames)."""
+    poses = (np.vstack(list(feats.values())) - prep.mean_) / prep.scale_
+    # An even subsample bounds the least-squares cost; consecutive 40 Hz frames add little.
+    step = max(1, -(-poses.shape[0] // _REDUCE_FIT_POSES))
+    poses = poses[::step]
+    out: dict[str, GPDM] = {}
+    reports: dict[str, dict[str, Any]] = {}
+    for space, model in models.items():
+        out[space], rep = reduce_centres(model, poses, min(max_centres, poses.shape[0]))
+        reports[space] = {
+            "before": rep.centres_before,
+            "after": rep.centres_after,
+            "rms_error": round(rep.rms_error, 6),
+            "max_error": round(rep.max_error, 6),
+        }
+        logger.info(
+            "%s: projection on %d of %d centres, rms error %.2g of the latent scale",
+            space,
+            rep.centres_after,
+            rep.centres_before,
+            rep.rms_error,
+        )
+    return out, reports
 
 
 def train_bundle(
@@ -494,19 +540,23 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         f"{tr.get('prototypes')} prototypes",
         "",
         f"{'class':<12} {'files':>5} {'frames':>7} {'prototypes':>10} {'threshold':>9} "
-        f"{'gpdm frames':>11} {'objective':>10}",
+        f"{'gpdm frames':>11} {'objective':>10} {'centres':>7} {'proj rms':>8}",
     ]
     fits = tr.get("fits", {})
+    reduced = tr.get("centres", {})
     for c in m.get("classes", []):
         pc = tr.get("per_class", {}).get(c, {})
         fit = fits.get(c, {})
         obj = fit.get("objective")
         threshold = m.get("thresholds", {}).get(c, float("nan"))
         objective = "" if obj is None else f"{obj:.1f}"
+        # Centres of the exported projection, and its error against the full one.
+        red = reduced.get(c, {})
+        rms = "" if "rms_error" not in red else f"{red['rms_error']:.2g}"
         lines.append(
             f"{c:<12} {pc.get('files', ''):>5} {pc.get('frames', ''):>7} "
             f"{pc.get('prototypes', ''):>10} {threshold:>9.3f} "
-            f"{fit.get('frames_used', ''):>11} {objective:>10}"
+            f"{fit.get('frames_used', ''):>11} {objective:>10} {red.get('after', ''):>7} {rms:>8}"
         )
     if SHARED_SPACE in fits:
         f = fits[SHARED_SPACE]

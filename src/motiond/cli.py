@@ -69,6 +69,7 @@ def _train_config(args: argparse.Namespace) -> Any:
         "hop_seconds": args.hop,
         "rejection_k": args.rejection_k,
         "smoothing_windows": args.smoothing,
+        "projection_centres": args.centres,
         "name": args.name,
     }
     if args.config:
@@ -275,6 +276,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="K",
         help="recommended smoothing: majority of a stream's last K windows (5)",
+    )
+    p.add_argument(
+        "--centres",
+        type=int,
+        metavar="M",
+        help="most back-constraint centres per class in the projection (200; 0: all)",
     )
     p.add_argument("--name", help="model name in the manifest (default: the folder's name)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle")

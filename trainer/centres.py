@@ -1,0 +1,174 @@
+"""Fewer back-constraint centres: a cheaper projection that stays close to the fitted one.
+
+A back-constrained GPDM projects a pose by ``x* = k(y* - mean, Y) A`` with one
+centre per training pose (N of them, 400 per class by default), and the
+daemon evaluates that kernel row for every frame of every stream in every
+class's space: the projection is most of the daemon's arithmetic. With the
+wide pose kernel training uses, the (N, N) kernel matrix has a fast-decaying
+spectrum (for the CMU classes 99.999 % of its trace lies in 60-170
+eigenvalues), so far fewer centres describe the same map.
+
+:func:`reduce_centres` keeps ``M`` of the N centres and refits their
+weights:
+
+1. the centres are chosen by greedy pivoted Cholesky of the (N, N) kernel:
+   each step takes the centre the ones already kept explain worst (largest
+   residual diagonal), so the kept columns span the kernel's leading
+   subspace and stay well conditioned;
+2. the new ``(M, Q)`` weights minimise the squared difference between the
+   reduced and the full map over a set of poses (least squares). ``motiond
+   train`` passes the training frames of *every* class: the daemon projects
+   each window into every class's space, so the map must hold up on other
+   classes' poses too, not only on the class's own.
+
+The reduced model's :meth:`~motiond.trainer.gpdm.GPDM.project` is the
+reduced map; the bundle's graph, prototypes and thresholds are all built
+from it, so training and serving still agree exactly. Only the fitted
+latents ``X_`` (``latents.npz``) keep the full map's values.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from motiond.errors import ConfigError, NotFittedError
+from motiond.trainer.gpdm import GPDM, pose_kernel
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+__all__ = ["CentreReduction", "pivoted_cholesky_order", "reduce_centres"]
+
+# Residual kernel diagonal (the kernel's diagonal is 1) below which the centres
+# kept already span every other one to rounding: more would add nothing.
+_SPANNED = 1e-12
+
+
+def pivoted_cholesky_order(kernel: ArrayLike, max_pivots: int) -> IntArray:
+    """Indices of the columns greedy pivoted Cholesky picks from a PSD matrix.
+
+    Parameters
+    ----------
+    kernel : (N, N) float array
+        Symmetric positive semi-definite (a kernel matrix).
+    max_pivots : int
+        Most indices returned.
+
+    Returns
+    -------
+    (M,) int array
+        M <= ``max_pivots`` distinct indices, in the order picked; fewer when
+        the residual diagonal falls below 1e-12 of the largest diagonal
+        entry (the rest is spanned).
+    """
+    k = np.asarray(kernel, dtype=np.float64)
+    n = k.shape[0]
+    if k.ndim != 2 or k.shape[1] != n:
+        raise ValueError(f"expected a square (N, N) matrix, got shape {k.shape}")
+    m = min(int(max_pivots), n)
+    diag = k.diagonal().copy()
+    floor = _SPANNED * float(diag.max()) if n else 0.0
+    factor = np.zeros((n, m))
+    picked: list[int] = []
+    for j in range(m):
+        p = int(np.argmax(diag))
+        if diag[p] <= floor:
+            break
+        picked.append(p)
+        column = (k[:, p] - factor[:, :j] @ factor[p, :j]) / np.sqrt(diag[p])
+        factor[:, j] = column
+        diag -= column**2
+        diag[p] = 0.0  # exactly, not to rounding: a kept centre is never picked twice
+    return np.array(picked, dtype=np.intp)
+
+
+@dataclass(frozen=True)
+class CentreReduction:
+    """What :func:`reduce_centres` did to one model.
+
+    Attributes
+    ----------
+    centres_before, centres_after : int
+        N and M.
+    rms_error : float
+        Root mean square of (reduced - full) projections over the fitting
+        poses, divided by the standard deviation of the full projections (0
+        when nothing was removed).
+    max_error : float
+        The largest absolute difference over those poses, on the same scale.
+    """
+
+    centres_before: int
+    centres_after: int
+    rms_error: float
+    max_error: float
+
+
+def reduce_centres(model: GPDM, poses: ArrayLike, max_centres: int) -> tuple[GPDM, CentreReduction]:
+    """A copy of ``model`` whose projection uses at most ``max_centres`` centres.
+
+    Parameters
+    ----------
+    model : GPDM
+        Fitted; left unchanged.
+    poses : (P, D) float array
+        Poses the reduced map is fitted to reproduce, preprocessed like the
+        training poses and not centred (what :meth:`GPDM.project` takes); P >=
+        ``max_centres``. Include the model's own training poses.
+    max_centres : int
+        M >= 1. A model with at most M centres is returned as it is.
+
+    Returns
+    -------
+    model : GPDM
+        A shallow copy with new ``bc_centres_`` (M, D), a subset of the old
+        ones, and ``bc_weights_`` (M, Q); or ``model`` itself.
+    report : CentreReduction
+
+    Raises
+    ------
+    ConfigError
+        ``max_centres`` < 1, or fewer poses than centres to fit.
+    NotFittedError
+        An unfitted model.
+    """
+    if not isinstance(max_centres, int) or isinstance(max_centres, bool) or max_centres < 1:
+        raise ConfigError(f"max_centres must be a positive integer, got {max_centres!r}")
+    if not hasattr(model, "bc_centres_"):
+        raise NotFittedError("reduce_centres needs a fitted GPDM; call fit() first")
+    centres = model.bc_centres_
+    n = centres.shape[0]
+    if n <= max_centres:
+        return model, CentreReduction(n, n, 0.0, 0.0)
+    y = np.asarray(poses, dtype=np.float64)
+    if y.ndim != 2 or y.shape[1] != centres.shape[1]:
+        raise ConfigError(
+            f"poses must be (P, {centres.shape[1]}) like the model's training poses, "
+            f"got shape {y.shape}"
+        )
+    if y.shape[0] < max_centres:
+        raise ConfigError(
+            f"{y.shape[0]} poses cannot fit the weights of {max_centres} centres; "
+            "pass at least as many poses as centres"
+        )
+    gamma = model.bc_inverse_width_
+    keep = pivoted_cholesky_order(pose_kernel(centres, None, gamma), max_centres)
+    full = model.project(y)
+    design = pose_kernel(y - model.mean_, centres[keep], gamma)
+    weights, *_ = np.linalg.lstsq(design, full, rcond=None)
+    diff = design @ weights - full
+    scale = float(full.std()) or 1.0
+    reduced = copy.copy(model)
+    reduced.bc_centres_ = np.ascontiguousarray(centres[keep])
+    reduced.bc_weights_ = np.ascontiguousarray(weights)
+    report = CentreReduction(
+        n,
+        int(keep.size),
+        float(np.sqrt(np.mean(diff**2))) / scale,
+        float(np.abs(diff).max()) / scale,
+    )
+    return reduced, report
