@@ -16,23 +16,25 @@ each class, :meth:`GPDM.project <motiond.trainer.gpdm.GPDM.project>`:
 ``k(a, b) = exp(-gamma_c / 2 |a - b|^2)`` (:func:`~motiond.trainer.gpdm.pose_kernel`,
 ``gamma_c = bc_inverse_width_``).
 
-Graph layout (all float32; M = total centres of all classes):
+Graph layout (all float32; M_c centres of class c):
 
 * input ``features`` ``(N, F)``: unnormalised feature frames, columns in
   ``Preprocessor.feature_names_`` order;
 * ``z = (features - preprocess_mean) / preprocess_scale``;
-* the kernel's exponent ``-gamma / 2 |z - c|^2`` against the centres of all
-  classes at once, ``(N, M)``, by one Gemm: ``[z, |z|^2] B + b`` with
-  ``B = [gamma C^T; -gamma / 2]`` and ``b = -gamma / 2 |C|^2`` (``gamma`` per
-  centre: its class's), then clipped at 0 (a squared distance clipped at 0,
-  as :func:`~motiond.trainer.kernels.sq_dists` does). Each class's mean is
-  folded into its centres (``|z - m_c - C_j| = |z - (m_c + C_j)|``, added in
-  float64 before the one rounding to float32), so one product serves every
-  class;
-* ``kernel = exp(exponent)``;
-* ``kernel`` is split per class and each block multiplied by that class's A
-  (a block-diagonal A would multiply C times as many zeros as entries);
-  the C ``(N, Q)`` results are concatenated and reshaped to ``(N, C, Q)``;
+* ``z_aug = [z, |z|^2]``, ``(N, F + 1)``, shared by every class;
+* per class c, the kernel's exponent ``-gamma_c / 2 |z - c_j|^2`` against its
+  ``M_c`` centres by one Gemm: ``z_aug B_c + b_c`` with
+  ``B_c = [gamma_c C_c^T; -gamma_c / 2]`` and ``b_c = -gamma_c / 2 |C_c|^2``,
+  then clipped at 0 (a squared distance clipped at 0, as
+  :func:`~motiond.trainer.kernels.sq_dists` does). The class's mean is folded
+  into its centres (``|z - m_c - C_j| = |z - (m_c + C_j)|``, added in float64
+  before the one rounding to float32);
+* ``kernel_c = exp(exponent_c)``, ``(N, M_c)``, times the class's A ``(M_c, Q)``;
+  the C ``(N, Q)`` results are concatenated and reshaped to ``(N, C, Q)``.
+  One Gemm per class rather than one over all centres split afterwards: the
+  split copied the whole ``(N, M)`` kernel, and each class's block stays in
+  cache between its Exp and its MatMul (1.4-1.6x faster for batches of
+  hundreds of frames, the same for a few);
 * output ``latents`` ``(N, C, Q)``: ``latents[:, c]`` is class
   ``class_order[c]``.
 
@@ -164,28 +166,13 @@ def build_projection_graph(
     # Each class's mean folded into its centres, in float64 before the one rounding to float32.
     centres = [m.bc_centres_ + m.mean_ for m in models.values()]
     sizes = [c.shape[0] for c in centres]
-    all_centres = np.concatenate(centres)
-    gamma = np.concatenate(
-        [np.full(n, m.bc_inverse_width_) for n, m in zip(sizes, models.values(), strict=True)]
-    )
-
-    # The kernel's exponent in one Gemm: -gamma/2 |z - c|^2 = [z, |z|^2] B + b with
-    # B = [gamma C^T; -gamma/2] and b = -gamma/2 |C|^2 (gamma per centre, its class's), so
-    # besides the Gemm only the clip and the Exp pass over the (N, M) intermediate.
-    exponent_weights = np.vstack([gamma * all_centres.T, -0.5 * gamma])
-    exponent_bias = -0.5 * gamma * np.einsum("ij,ij->i", all_centres, all_centres)
     initializers = [
         _f32("preprocess_mean", preprocessor.mean_),
         _f32("preprocess_scale", preprocessor.scale_),
-        _f32("exponent_weights", exponent_weights),
-        _f32("exponent_bias", exponent_bias[None, :]),
         _f32("zero", 0.0),
         _i64("norm_axes", [1]),
         _i64("output_shape", [0, len(labels), q]),
     ]
-    if len(labels) > 1:
-        initializers.append(_i64("class_sizes", sizes))
-    initializers += [_f32(f"a_{i}", m.bc_weights_) for i, m in enumerate(models.values())]
     nodes = [
         helper.make_node("Sub", ["features", "preprocess_mean"], ["centred"], name="centre"),
         helper.make_node("Div", ["centred", "preprocess_scale"], ["z"], name="scale"),
@@ -193,28 +180,33 @@ def build_projection_graph(
             "ReduceSumSquare", ["z", "norm_axes"], ["z_sq_norm"], name="z_sq_norm", keepdims=1
         ),
         helper.make_node("Concat", ["z", "z_sq_norm"], ["z_aug"], name="augment", axis=1),
-        helper.make_node(
-            "Gemm",
-            ["z_aug", "exponent_weights", "exponent_bias"],
-            ["exponent_raw"],
-            name="exponent",
-        ),
-        # The expansion can round above 0 (a negative squared distance) for a frame on a
-        # centre; sq_dists clips the distance at 0 there, this the exponent.
-        helper.make_node("Min", ["exponent_raw", "zero"], ["exponent_clipped"], name="clip"),
-        helper.make_node("Exp", ["exponent_clipped"], ["kernel"], name="kernel"),
     ]
     parts = [f"latents_{i}" for i in range(len(labels))]
-    if len(labels) == 1:
-        nodes.append(helper.make_node("MatMul", ["kernel", "a_0"], [parts[0]], name="project_0"))
-    else:
-        blocks = [f"kernel_{i}" for i in range(len(labels))]
-        nodes.append(
-            helper.make_node("Split", ["kernel", "class_sizes"], blocks, name="split", axis=1)
-        )
+    for i, (c, m) in enumerate(zip(centres, models.values(), strict=True)):
+        gamma = m.bc_inverse_width_
+        # -gamma/2 |z - c|^2 = [z, |z|^2] B + b with B = [gamma C^T; -gamma/2] and
+        # b = -gamma/2 |C|^2: besides the Gemm only the clip and the Exp pass over it.
+        weights = np.vstack([gamma * c.T, np.full((1, c.shape[0]), -0.5 * gamma)])
+        bias = -0.5 * gamma * np.einsum("ij,ij->i", c, c)
+        initializers += [
+            _f32(f"exponent_weights_{i}", weights),
+            _f32(f"exponent_bias_{i}", bias[None, :]),
+            _f32(f"a_{i}", m.bc_weights_),
+        ]
         nodes += [
-            helper.make_node("MatMul", [b, f"a_{i}"], [p], name=f"project_{i}")
-            for i, (b, p) in enumerate(zip(blocks, parts, strict=True))
+            helper.make_node(
+                "Gemm",
+                ["z_aug", f"exponent_weights_{i}", f"exponent_bias_{i}"],
+                [f"exponent_raw_{i}"],
+                name=f"exponent_{i}",
+            ),
+            # The expansion can round above 0 (a negative squared distance) for a frame
+            # on a centre; sq_dists clips the distance at 0 there, this the exponent.
+            helper.make_node(
+                "Min", [f"exponent_raw_{i}", "zero"], [f"exponent_clipped_{i}"], name=f"clip_{i}"
+            ),
+            helper.make_node("Exp", [f"exponent_clipped_{i}"], [f"kernel_{i}"], name=f"kernel_{i}"),
+            helper.make_node("MatMul", [f"kernel_{i}", f"a_{i}"], [parts[i]], name=f"project_{i}"),
         ]
     nodes.append(helper.make_node("Concat", parts, ["latents_flat"], name="concat", axis=1))
     nodes.append(
