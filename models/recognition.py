@@ -395,67 +395,98 @@ class WindowAccumulator:
             )
         if s.size and (s.min() < 0 or s.max() >= self._cap):
             raise SpecError(f"slots must be opened (reset) before update; got {s.max()}")
-        rank = occurrence_rank(s)
-        done_rows: list[IntArray] = []
-        done_mom: list[FloatArray] = []
-        done_pts: list[FloatArray] = []
-        # Rows of one rank have distinct slots, so each rank is one vectorised step;
-        # streams that send one frame per message make this a single step.
-        for r in range(int(rank.max()) + 1 if s.size else 0):
-            rows = np.flatnonzero(rank == r)
-            fin, mom, pts = self._step(s[rows], x[rows])
-            done_rows.append(rows[fin])
-            done_mom.append(mom)
-            done_pts.append(pts)
-        if not done_rows:
-            empty = WindowSums(
-                np.zeros((0, self.n_spaces, 10)), np.zeros((0, self.n_spaces, self.n_latent))
-            )
+        n_sp, q, w = self.n_spaces, self.n_latent, self.window
+        if s.size == 0:
+            empty = WindowSums(np.zeros((0, n_sp, 10)), np.zeros((0, n_sp, q)))
             return np.zeros(0, dtype=np.intp), empty
-        rows_all = np.concatenate(done_rows)
-        order = np.argsort(rows_all, kind="stable")
-        sums = WindowSums(np.concatenate(done_mom)[order], np.concatenate(done_pts)[order])
-        return rows_all[order], sums
+        # Slot-major order, each slot's rows in time order: then a slot's frames of this
+        # call are consecutive rows and every running sum is one segmented cumsum.
+        order = np.argsort(s, kind="stable")
+        ss, xs = s[order], x[order]
+        new_run = np.empty(ss.size, dtype=bool)
+        new_run[0] = True
+        np.not_equal(ss[1:], ss[:-1], out=new_run[1:])
+        starts = np.flatnonzero(new_run)
+        counts = np.diff(starts, append=ss.size)
+        su = ss[starts]
+        run_start = np.repeat(starts, counts)
+        rank = np.arange(ss.size) - run_start
+        before = self._count[su]
+        k = np.repeat(before, counts) + rank  # each row's frame index in its slot
 
-    def _step(self, s: IntArray, x: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
-        """One frame for each of the distinct slots ``s``."""
-        w = self.window
-        k = self._count[s]
-        # Rings are indexed through flat (slot * length + position) views: one
-        # integer index per row is several times cheaper than two.
-        pt_ring = self._pt_ring.reshape(-1, self.n_spaces, self.n_latent)
-        seg_ring = self._seg_ring.reshape(-1, self.n_spaces, 10)
-        # Point k replaces point k - W in the ring (position k % W).
-        p_idx = s * w + k % w
-        old_pt = pt_ring[p_idx]
-        old_pt[k < w] = 0.0
-        self._pt_sum[s] += x - old_pt
-        pt_ring[p_idx] = x
-        # Segment k (points k-1 -> k) replaces segment k - (W-1), both at (k-1) % (W-1).
-        has_prev = k >= 1
-        if has_prev.any():
-            sp = s[has_prev]
-            kp = k[has_prev]
-            a = self._last[sp]
-            b = x[has_prev]
-            terms = _segment_terms(
-                a[..., 0], a[..., 1], a[..., 2], b[..., 0], b[..., 1], b[..., 2], self.rule
-            )
-            new_seg = np.stack(terms, axis=-1)  # (n, L, 10)
-            g_idx = sp * (w - 1) + (kp - 1) % (w - 1)
-            old_seg = seg_ring[g_idx]
-            old_seg[kp < w] = 0.0
-            self._seg_sum[sp] += new_seg - old_seg
-            seg_ring[g_idx] = new_seg
-        self._last[s] = x
-        k1 = k + 1
-        self._count[s] = k1
-        resync = s[(k1 % _RESYNC_FRAMES == 0) & (k1 >= w)]
+        # Points: frame k enters, frame k - W leaves (from this call, or from the ring).
+        flat_pts = self._pt_ring.reshape(-1, n_sp, q)
+        leave = k - w
+        old_pt = np.zeros_like(xs)
+        from_ring = (leave >= 0) & (rank < w)
+        old_pt[from_ring] = flat_pts[ss[from_ring] * w + leave[from_ring] % w]
+        in_call = rank >= w
+        old_pt[in_call] = xs[np.flatnonzero(in_call) - w]
+        pt_run = self._running(xs - old_pt, starts, counts, self._pt_sum[su])
+
+        # Segments: segment k (points k-1 -> k) enters, segment k - (W-1) leaves.
+        prev = np.empty_like(xs)
+        prev[1:] = xs[:-1]
+        prev[starts] = self._last[su]
+        terms = _segment_terms(
+            prev[..., 0], prev[..., 1], prev[..., 2], xs[..., 0], xs[..., 1], xs[..., 2], self.rule
+        )
+        new_seg = np.stack(terms, axis=-1)  # (B, L, 10)
+        new_seg[k == 0] = 0.0  # a slot's first frame has no segment
+        flat_seg = self._seg_ring.reshape(-1, n_sp, 10)
+        old_seg = np.zeros_like(new_seg)
+        seg_leave = k - (w - 1)  # >= 1 once the window is full
+        from_ring = (seg_leave >= 1) & (rank < w - 1)
+        old_seg[from_ring] = flat_seg[
+            ss[from_ring] * (w - 1) + (seg_leave[from_ring] - 1) % (w - 1)
+        ]
+        in_call = rank >= w - 1
+        old_seg[in_call] = new_seg[np.flatnonzero(in_call) - (w - 1)]
+        seg_run = self._running(new_seg - old_seg, starts, counts, self._seg_sum[su])
+
+        # State: the last W points and W-1 segments of each slot go into its rings.
+        after = before + counts
+        last_row = starts + counts - 1
+        keep = k >= np.repeat(after, counts) - w
+        flat_pts[ss[keep] * w + k[keep] % w] = xs[keep]
+        keep = (k >= 1) & (k >= np.repeat(after, counts) - (w - 1))
+        flat_seg[ss[keep] * (w - 1) + (k[keep] - 1) % (w - 1)] = new_seg[keep]
+        self._pt_sum[su] = pt_run[last_row]
+        self._seg_sum[su] = seg_run[last_row]
+        self._last[su] = xs[last_row]
+        self._count[su] = after
+        # Recompute from the rings when a slot passes a multiple of _RESYNC_FRAMES.
+        resync = su[(after // _RESYNC_FRAMES > before // _RESYNC_FRAMES) & (after >= w)]
         if resync.size:
             self._seg_sum[resync] = self._seg_ring[resync].sum(axis=1)
             self._pt_sum[resync] = self._pt_ring[resync].sum(axis=1)
-        fin = np.flatnonzero((k1 >= w) & ((k1 - w) % self.hop == 0))
-        return fin, self._seg_sum[s[fin]], self._pt_sum[s[fin]]
+
+        k1 = k + 1
+        done = np.flatnonzero((k1 >= w) & ((k1 - w) % self.hop == 0))
+        rows_in = order[done]
+        back = np.argsort(rows_in, kind="stable")  # input order
+        sums = WindowSums(seg_run[done][back], pt_run[done][back])
+        return rows_in[back], sums
+
+    @staticmethod
+    def _running(
+        deltas: FloatArray, starts: IntArray, counts: IntArray, base: FloatArray
+    ) -> FloatArray:
+        """Each row's running sum: its slot's ``base`` plus the slot's deltas up to the row."""
+        if deltas.shape[0] == base.shape[0]:
+            # One row per slot (single-frame streams): exactly the one-step update.
+            only: FloatArray = base + deltas
+            return only
+        # One cumsum over all slots, minus what earlier slots carried into each. The
+        # carried totals are sums of window changes (plus the first windows of new
+        # slots), so the rounding this adds is ~1e-16 x rows x slots of a window's
+        # magnitude; the resync against the rings bounds it over time anyway.
+        total = np.cumsum(deltas, axis=0)
+        # Per slot, subtract what the cumsum carried over from the slots before it.
+        carried = np.zeros_like(base)
+        carried[1:] = total[starts[1:] - 1]
+        out: FloatArray = total + np.repeat(base - carried, counts, axis=0)
+        return out
 
 
 def occurrence_rank(s: IntArray) -> IntArray:

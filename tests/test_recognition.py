@@ -101,6 +101,32 @@ def test_accumulator_stays_exact_over_long_streams() -> None:
     np.testing.assert_allclose(sums.points, want.points, rtol=1e-8, atol=1e-10)
 
 
+def test_long_streams_in_chunks_cross_resyncs_exactly() -> None:
+    rng = np.random.default_rng(5)
+    chunks = (1, 333, 2, 700, 40, 1024)
+    n = sum(chunks)
+    curves = {0: _walk(rng, n, 1) * 0.1, 7: _walk(rng, n, 1) * 10.0}
+    acc = WindowAccumulator(40, 10, 1)
+    for slot in curves:
+        acc.reset(slot)
+    got: dict[int, list[np.ndarray]] = {0: [], 7: []}
+    a = 0
+    for chunk in chunks:
+        # Both slots in one call, their rows randomly merged (each in time order),
+        # crossing frames 1024 and 2048 (resyncs) inside a call.
+        owner = rng.permutation(np.r_[np.zeros(chunk, dtype=int), np.full(chunk, 7)])
+        xs = np.empty((2 * chunk, 1, 3))
+        for slot, curve in curves.items():
+            xs[owner == slot] = curve[a : a + chunk]
+        rows, sums = acc.update(owner, xs)
+        for r, m in zip(rows.tolist(), sums.moments, strict=True):
+            got[int(owner[r])].append(m)
+        a += chunk
+    for slot, curve in curves.items():
+        want = window_sums(curve, 40, 10).moments
+        np.testing.assert_allclose(np.array(got[slot]), want, rtol=1e-8, atol=1e-10)
+
+
 def test_reset_starts_a_slot_over() -> None:
     rng = np.random.default_rng(4)
     a, b = _walk(rng, 30, 1), _walk(rng, 30, 1)
