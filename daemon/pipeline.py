@@ -68,7 +68,6 @@ MIN_STREAM_RATE = 10.0
 MAX_STREAM_RATE = 1000.0
 # Distinct declared channel lists whose column maps are kept.
 _COLUMN_MAPS = 256
-_UNSEEN: Any = object()
 
 
 @dataclass(frozen=True)
@@ -231,9 +230,8 @@ class Pipeline:
         assert block.channels is not None
         # Streams declaring the same channels share one column map, so a batch of
         # them is reordered by one selection (_Parts.model_order).
-        known = self._column_maps.get(block.channels, _UNSEEN)
-        if known is not _UNSEEN:
-            return known
+        if block.channels in self._column_maps:
+            return self._column_maps[block.channels]
         cols = self._column_map(block.channels)
         if len(self._column_maps) >= _COLUMN_MAPS:
             self._column_maps.clear()  # a bound on what clients can make us keep

@@ -28,7 +28,7 @@ import math
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final, NoReturn, TypeGuard, cast
+from typing import Any, Final, NoReturn, TypeGuard
 
 import msgpack
 import numpy as np
@@ -336,7 +336,6 @@ def decode_ingest(
         and type(payload) is bytes
     ):
         _refuse_header(msg)
-    stream, seq, payload = cast(str, stream), cast(int, seq), cast(bytes, payload)
     channels = msg.get("channels")
     rate = msg.get("rate")
     if channels is not None or rate is not None:

@@ -541,7 +541,10 @@ class Server:
         """Decode one message into ``batch`` (processing the batch first when needed)."""
         for _ in range(2):
             if batch.width is None:
-                batch.width = partial(self._width, batch)
+                assert self.pipeline is not None
+                # The pipeline's own width, unless a reload's carried declarations or a
+                # declaration earlier in the batch need the checks of _width.
+                batch.width = partial(self._width, batch) if self._carry else self.pipeline.width
             try:
                 # Finiteness is checked once per batch (_process), not per message.
                 block = decode_ingest(
@@ -611,6 +614,7 @@ class Server:
             or len(block.channels) != self.pipeline.width(block.stream)
         ):
             batch.unsettled.add(block.stream)
+            batch.width = partial(self._width, batch)
 
     def _process(self, batch: _Batch) -> None:
         """One pipeline call for the batch; publish and count what it gave."""

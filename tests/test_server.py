@@ -526,6 +526,41 @@ def replace_time(block: FrameBlock, offset: float) -> FrameBlock:
     )
 
 
+def test_a_declaration_inside_a_batch_sets_the_width_of_what_follows(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    """One received batch (the loop's own batching, driven directly): declare 62 channels, then
+    send undeclared 62-value frames; and a stream that keeps the model's 50 beside it."""
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    model_cols = [golf.channels.index(c) for c in load_model(tiny_bundle).channels]
+    server = Server(make_config(tiny_bundle, http_bind=""))
+    server.start()
+    try:
+        from motiond.daemon.server import _Batch
+
+        batch = _Batch()
+        for i in range(30):
+            first = {"channels": list(golf.channels), "rate": 120.0} if i == 0 else {}
+            for stream, frames in (
+                ("wide", full[i : i + 1]),
+                ("narrow", full[i : i + 1, model_cols]),
+            ):
+                raw = encode_ingest(
+                    stream, i, i / 120, frames, **(first if stream == "wide" else {})
+                )
+                batch = server._accept(raw, time.perf_counter(), batch)
+        server._process(batch)
+        assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 0
+        assert metric(server, "motiond_frames_received_total") == 60
+        assert server.pipeline is not None
+        assert server.pipeline.width("wide") == 62
+        assert server.pipeline.width("narrow") == 50
+    finally:
+        server.stop()
+        server._close()
+
+
 def test_an_exception_in_a_batch_is_counted_and_survived(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
