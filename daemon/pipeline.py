@@ -198,6 +198,10 @@ class Pipeline:
         if self.hop < 1:
             raise ConfigError(f"hop must be >= 1 frame, got {self.hop}")
         self.smoothing = int(self.settings.smoothing or model.smoothing_windows)
+        # Per class, the latent space whose invariants a prediction of it reports.
+        self._space_index: IntArray = np.array(
+            [self._space_of(c) for c in model.classes], dtype=np.intp
+        )
         self._prep = MultiStreamPreprocessor(model.preprocessor, normalize=False)
         self._acc = WindowAccumulator(
             self.window, self.hop, len(model.spaces), model.n_latent, rule=spec.rule
@@ -470,16 +474,26 @@ class Pipeline:
         stats.windows += int(slots.size)
         preds: list[Prediction] = []
         rate = self.model.rate
-        for i, (slot, end) in enumerate(zip(slots.tolist(), ends.tolist(), strict=True)):
+        n = slots.size
+        nearest = match.nearest
+        # Python values for all windows at once: per-element numpy access costs more.
+        rows = np.arange(n)
+        nearest_distance = match.distances[rows, nearest].tolist()
+        invariants = inv[rows, self._space_index[nearest]].tolist()
+        margins = match.margins.tolist()
+        tops = match.top_all(self.settings.top_k)
+        classes = self.model.classes
+        change_only = self.settings.publish_mode == "change"
+        for i, (slot, end, near) in enumerate(
+            zip(slots.tolist(), ends.tolist(), nearest.tolist(), strict=True)
+        ):
             stream = self._slot_stream[slot]
             st = self._streams[stream]
-            nearest = int(match.nearest[i])
-            raw_label = self.model.classes[nearest]
             label = self._smooth(st, match.labels[i])
-            if self.settings.publish_mode == "change" and label == st.published:
+            if change_only and label == st.published:
                 continue
             st.published = label
-            m0, m1, m2, m3 = (float(v) for v in inv[i, self._space_of(raw_label)])
+            m0, m1, m2, m3 = invariants[i]
             preds.append(
                 Prediction(
                     stream=stream,
@@ -487,10 +501,10 @@ class Pipeline:
                     time_start=st.t0 + (end - self.window + 1) / rate,
                     time_end=st.t0 + end / rate,
                     label=label,
-                    raw_label=raw_label,
-                    distance=float(match.distances[i, nearest]),
-                    margin=float(match.margins[i]),
-                    top=tuple(match.top(i, self.settings.top_k)),
+                    raw_label=classes[near],
+                    distance=nearest_distance[i],
+                    margin=margins[i],
+                    top=tuple(tops[i]),
                     invariants=(m0, m1, m2, m3),
                     frames=end + 1,
                 )

@@ -534,6 +534,16 @@ class Match:
         order = np.argsort(self.distances[i], kind="stable")[:k]
         return [(self.classes[j], float(self.distances[i, j])) for j in order]
 
+    def top_all(self, k: int) -> list[list[tuple[str, float]]]:
+        """:meth:`top` of every window (one sort for all of them)."""
+        order = np.argsort(self.distances, axis=1, kind="stable")[:, :k]
+        dist = np.take_along_axis(self.distances, order, axis=1).tolist()
+        names = self.classes
+        return [
+            [(names[j], d) for j, d in zip(row, drow, strict=True)]
+            for row, drow in zip(order.tolist(), dist, strict=True)
+        ]
+
 
 @dataclass
 class PrototypeMatcher:

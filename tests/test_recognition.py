@@ -220,6 +220,8 @@ def test_matcher_distances_equal_brute_force() -> None:
     sorted_d = np.sort(d, axis=1)
     np.testing.assert_allclose(match.margins, sorted_d[:, 1] - sorted_d[:, 0])
     assert match.top(0, 2)[0][0] == m.classes_[int(d[0].argmin())]
+    for k in (1, 2, len(m.classes_) + 1):
+        assert match.top_all(k) == [match.top(i, k) for i in range(len(q))]
 
 
 def test_matcher_rejects_far_windows_and_keeps_near_ones() -> None:
