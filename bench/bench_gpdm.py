@@ -1,6 +1,6 @@
 """Benchmark: our GPDM against the reference MATLAB GPDM code (GNU Octave) on CMU 35_01.
 
-The setting is the reference's measured run (``/work/shared/notes/reference-facts.md``):
+The setting is the reference code's own measured run:
 CMU 35_01, every 4th frame (N = 90), the 50 DOFs left after dropping the
 hand/finger/thumb/toe channels, root translations as forward frame
 differences after downsampling, mean subtracted, Q = 3, second-order

@@ -12,13 +12,14 @@ Preprocessor is fitted on CMU 16_15 so the graph has the real F = 50 input.
 The numpy path is :func:`~motiond.trainer.onnx_export.project_reference` (the
 models' own ``project``).
 
-Measured here (9 x 400): about 32 / 7.1 / 8.3 us per frame in onnxruntime
-against 245 / 27 / 21 in numpy for batches of 1 / 40 / 400; 1 x 900: 12.4 /
-1.6 / 1.6 against 40 / 5.7 / 5.4.
+Measured here with the per-class graph (9 x 400): about 35 / 5.6 / 5.6 us per
+frame in onnxruntime against 210 / 24 / 18 in numpy for batches of 1 / 40 /
+400; 9 x 200 (the training default): 40 / 3.2 / 2.6 against 167 / 14 / 9.1;
+1 x 900: 12 / 1.5 / 1.5 against 38 / 5.5 / 5.2.
 
 Run from the repository root (about 6 s)::
 
-    MOTIOND_DATA=/work/shared/data .venv/bin/python bench/bench_onnx.py
+    MOTIOND_DATA=../shared/data .venv/bin/python bench/bench_onnx.py
     .venv/bin/python bench/bench_onnx.py --classes 3 --centres 900
 """
 

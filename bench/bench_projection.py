@@ -41,7 +41,7 @@ BLAS thread), and the sensitivity to the pose kernel's inverse width and ridge.
 
 Run from the repository root (about 2 minutes on 2 cores)::
 
-    MOTIOND_DATA=/work/shared/data .venv/bin/python bench/bench_projection.py
+    MOTIOND_DATA=../shared/data .venv/bin/python bench/bench_projection.py
     .venv/bin/python bench/bench_projection.py --rounds 30 --no-sensitivity   # quick look
 """
 
