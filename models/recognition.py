@@ -284,14 +284,17 @@ def window_invariants(sums: WindowSums) -> FloatArray:
 
 
 class WindowAccumulator:
-    """Window sums of many streams, updated one latent frame per stream at a time.
+    """Window sums of many streams, updated with any number of latent frames per stream.
 
     Each stream lives in an integer slot. Per slot the accumulator keeps
     rings of the last W-1 segment terms and W points and their
     running sums, so a frame costs O(1) whatever W is, and a window's sums
-    are ready the moment its last frame arrives. Every :data:`_RESYNC_FRAMES`
-    frames a slot's running sums are recomputed from its rings, which bounds
-    their rounding drift on endless streams.
+    are ready the moment its last frame arrives. One :meth:`update` call
+    takes all its frames in one vectorised pass (segmented running sums), so
+    a stream sending many frames per call costs no more per frame than many
+    streams sending one. When a call takes a slot past a multiple of
+    :data:`_RESYNC_FRAMES` frames, the slot's running sums are recomputed
+    from its rings, which bounds their rounding drift on endless streams.
 
     Parameters
     ----------
