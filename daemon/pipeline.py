@@ -51,7 +51,6 @@ from motiond.models.recognition import (
     UNKNOWN,
     WindowAccumulator,
     WindowSums,
-    occurrence_rank,
     window_features,
     window_invariants,
 )
@@ -159,7 +158,6 @@ class _Stream:
     columns: IntArray | None  # declared channel order -> model order; None: model order
     width: int
     t0: float  # producer time of the stream's (or the last reset's) first frame
-    n_raw: int = 0  # raw frames since t0
     out_seq: int = 0
     last_seen: float = 0.0
     recent: deque[str] = field(default_factory=deque)
@@ -211,8 +209,6 @@ class Pipeline:
         self._next_slot = 0
         self._slot_stream: dict[int, str] = {}
         self._column_maps: dict[tuple[str, ...], IntArray | None] = {}
-        # Preprocessed frames per slot since its stream started (window time spans).
-        self._n_out: IntArray = np.zeros(64, dtype=np.intp)
 
     # ------------------------------------------------------------------ streams
 
@@ -269,7 +265,6 @@ class Pipeline:
         slot = self._free.pop() if self._free else self._take_slot()
         self._prep.open(slot, rate)
         self._acc.reset(slot)
-        self._n_out[slot] = 0
         width = len(block.channels) if block.channels is not None else len(self.model.channels)
         st = _Stream(slot, block.seq, rate, columns, width, block.time, last_seen=now)
         self._streams[stream] = st
@@ -291,8 +286,6 @@ class Pipeline:
     def _take_slot(self) -> int:
         slot = self._next_slot
         self._next_slot += 1
-        if slot >= self._n_out.shape[0]:
-            self._n_out = np.concatenate([self._n_out, np.zeros_like(self._n_out)])
         return slot
 
     def _restart(self, st: _Stream, block: FrameBlock) -> None:
@@ -300,8 +293,7 @@ class Pipeline:
         self._prep.close(st.slot)
         self._prep.open(st.slot, st.rate)
         self._acc.reset(st.slot)
-        st.t0, st.n_raw = block.time, 0
-        self._n_out[st.slot] = 0
+        st.t0 = block.time
         st.recent.clear()
 
     def close(self, stream: str) -> None:
@@ -415,9 +407,7 @@ class Pipeline:
                 # can refuse it and nothing restarts: _admit's bookkeeping, inline.
                 st.next_seq += 1
                 st.last_seen = t
-                k = frames.shape[0]
-                st.n_raw += k
-                parts.add(st.slot, k, frames, st.columns)
+                parts.add(st.slot, frames.shape[0], frames, st.columns)
                 pending.add(block.stream)
                 continue
             restart = self._restarts(block)
@@ -433,7 +423,6 @@ class Pipeline:
                     stats.refused_streams += 1
                 errors.append(ErrorEvent(block.stream, rej.reason, rej.detail, block.seq))
                 continue
-            st.n_raw += frames.shape[0]
             parts.add(st.slot, frames.shape[0], frames, st.columns)
             pending.add(block.stream)
         preds += self._run(parts, stats)
@@ -455,12 +444,9 @@ class Pipeline:
         if out_slots.size == 0:
             return []
         latents = self._project(feats, stats)
-        # Each output row's frame index within its stream (for the window's time span).
-        rank = occurrence_rank(out_slots)
-        index = self._n_out[out_slots] + rank
-        np.add.at(self._n_out, out_slots, 1)
-        rows, sums = self._acc.update(out_slots, latents)
-        return self._classify(out_slots[rows], index[rows], sums, stats)
+        # `ends`: where in its stream each window ends (the window's time span).
+        rows, ends, sums = self._acc.update_with_ends(out_slots, latents)
+        return self._classify(out_slots[rows], ends, sums, stats)
 
     def _classify(
         self, slots: IntArray, ends: IntArray, sums: WindowSums, stats: BatchStats
@@ -560,10 +546,8 @@ class Pipeline:
         if tail.shape[0]:
             latents = self._project(tail, stats)
             slots = np.full(tail.shape[0], st.slot, dtype=np.intp)
-            ends = self._n_out[st.slot] + np.arange(tail.shape[0], dtype=np.intp)
-            self._n_out[st.slot] += tail.shape[0]
-            rows, sums = self._acc.update(slots, latents)
-            preds = self._classify(slots[rows], ends[rows], sums, stats)
+            rows, ends, sums = self._acc.update_with_ends(slots, latents)
+            preds = self._classify(slots[rows], ends, sums, stats)
         self.close(stream)
         return preds, stats
 

@@ -50,6 +50,7 @@ from motiond.models.rotation import (
     rotate_about_up,
     split_heading,
 )
+from motiond.models.slots import slot_runs
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -191,17 +192,6 @@ class _RateGroup:
         index: IntArray = base[:, None] + self.taps[None, :]
         weight: FloatArray = self.table[n % self.period]
         return index, weight
-
-
-def _segments(sorted_slots: IntArray) -> tuple[IntArray, IntArray, IntArray]:
-    """Runs of equal slots in a sorted (B,) array: (starts, counts, slots), each (U,)."""
-    b = sorted_slots.shape[0]
-    new = np.empty(b, dtype=bool)
-    new[0] = True
-    np.not_equal(sorted_slots[1:], sorted_slots[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
-    counts = np.diff(starts, append=b)
-    return starts, counts, sorted_slots[starts]
 
 
 def _previous(
@@ -469,7 +459,7 @@ class MultiStreamPreprocessor:
         if s.shape[0] > 1 and not bool(np.all(s[1:] >= s[:-1])):
             order = np.argsort(s, kind="stable")  # slot-major, arrival order within a slot
             s, raw = s[order], raw[order]
-        starts, counts, su = _segments(s)
+        starts, counts, su = slot_runs(s)
         features = self._features(s, raw, starts, counts, su)
 
         # Without a resampling rate there is no ring to overflow.
@@ -486,7 +476,7 @@ class MultiStreamPreprocessor:
             parts = []
             for a, b in itertools.pairwise(bounds.tolist()):
                 rows = by_round[a:b]
-                parts.append(self._resample(s[rows], features[rows], _segments(s[rows])))
+                parts.append(self._resample(s[rows], features[rows], slot_runs(s[rows])))
             out_slots = np.concatenate([p[0] for p in parts])
             out_frames = np.concatenate([p[1] for p in parts])
         return out_slots, self._finish(out_frames)
@@ -518,7 +508,8 @@ class MultiStreamPreprocessor:
     ) -> FloatArray:
         """Steps 2-3 on slot-sorted (B, D_in) frames; updates the carried state.
 
-        ``starts``, ``counts``, ``su`` are the runs of ``s`` (see :func:`_segments`).
+        ``starts``, ``counts``, ``su`` are the runs of ``s``
+        (:func:`~motiond.models.slots.slot_runs`).
         """
         spec = self.spec
         fresh = self._n_in[su] == 0
@@ -581,7 +572,7 @@ class MultiStreamPreprocessor:
     ) -> tuple[IntArray, FloatArray]:
         """Step 4 on slot-sorted (B, F) features, at most one ring's room per slot.
 
-        ``segments`` are the runs of ``s`` (:func:`_segments`).
+        ``segments`` are the runs of ``s`` (:func:`~motiond.models.slots.slot_runs`).
         """
         starts, counts, su = segments
         n_before = self._n_in[su]

@@ -53,6 +53,7 @@ from motiond.models.invariants import (
     scale_normalize,
     segment_moments,
 )
+from motiond.models.slots import occurrence_rank, slot_runs
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -389,6 +390,22 @@ class WindowAccumulator:
         sums : WindowSums
             The n windows' sums, row for row.
         """
+        rows, _, sums = self.update_with_ends(slots, latents)
+        return rows, sums
+
+    def update_with_ends(
+        self, slots: ArrayLike, latents: ArrayLike
+    ) -> tuple[IntArray, IntArray, WindowSums]:
+        """:meth:`update`, also returning where in its slot each completed window ends.
+
+        Returns
+        -------
+        rows : (n,) int array
+        ends : (n,) int array
+            The frame index, within its slot since it was opened or reset, of
+            each completed window's last frame.
+        sums : WindowSums
+        """
         s = np.asarray(slots, dtype=np.intp).reshape(-1)
         x = _as_latents(latents)
         if x.shape[0] != s.shape[0] or x.shape[1:] != (self.n_spaces, self.n_latent):
@@ -401,17 +418,12 @@ class WindowAccumulator:
         n_sp, q, w = self.n_spaces, self.n_latent, self.window
         if s.size == 0:
             empty = WindowSums(np.zeros((0, n_sp, 10)), np.zeros((0, n_sp, q)))
-            return np.zeros(0, dtype=np.intp), empty
+            return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), empty
         # Slot-major order, each slot's rows in time order: then a slot's frames of this
         # call are consecutive rows and every running sum is one segmented cumsum.
         order = np.argsort(s, kind="stable")
         ss, xs = s[order], x[order]
-        new_run = np.empty(ss.size, dtype=bool)
-        new_run[0] = True
-        np.not_equal(ss[1:], ss[:-1], out=new_run[1:])
-        starts = np.flatnonzero(new_run)
-        counts = np.diff(starts, append=ss.size)
-        su = ss[starts]
+        starts, counts, su = slot_runs(ss)
         run_start = np.repeat(starts, counts)
         rank = np.arange(ss.size) - run_start
         before = self._count[su]
@@ -469,7 +481,7 @@ class WindowAccumulator:
         rows_in = order[done]
         back = np.argsort(rows_in, kind="stable")  # input order
         sums = WindowSums(seg_run[done][back], pt_run[done][back])
-        return rows_in[back], sums
+        return rows_in[back], k[done][back], sums
 
     @staticmethod
     def _running(
@@ -490,19 +502,6 @@ class WindowAccumulator:
         carried[1:] = total[starts[1:] - 1]
         out: FloatArray = total + np.repeat(base - carried, counts, axis=0)
         return out
-
-
-def occurrence_rank(s: IntArray) -> IntArray:
-    """For each row of ``s`` (B,) int, how many earlier rows have the same value."""
-    if s.size == 0:
-        return np.zeros(0, dtype=np.intp)
-    order = np.argsort(s, kind="stable")
-    sorted_s = s[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(sorted_s)) + 1]
-    run_start = np.repeat(starts, np.diff(np.r_[starts, s.size]))
-    rank = np.empty(s.size, dtype=np.intp)
-    rank[order] = np.arange(s.size) - run_start
-    return rank
 
 
 # --------------------------------------------------------------------------- matching

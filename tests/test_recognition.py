@@ -19,6 +19,7 @@ from motiond.models.recognition import (
     window_invariants,
     window_sums,
 )
+from motiond.models.slots import slot_runs
 
 
 def _walk(rng: np.random.Generator, t: int, spaces: int, q: int = 3) -> np.ndarray:
@@ -66,7 +67,7 @@ def test_accumulator_equals_batch_windows_for_any_interleaving(
     pos = [0] * n_streams
     got: list[list[np.ndarray]] = [[] for _ in range(n_streams)]
     while any(p < len(c) for p, c in zip(pos, curves, strict=True)):
-        rows_s, rows_x, owner = [], [], []
+        rows_s, rows_x, owner, at = [], [], [], []
         for _ in range(int(rng.integers(1, 4))):
             live = [i for i in range(n_streams) if pos[i] < len(curves[i])]
             if not live:
@@ -78,8 +79,11 @@ def test_accumulator_equals_batch_windows_for_any_interleaving(
             rows_s += [int(slots[i])] * len(chunk)
             rows_x.append(chunk)
             owner += [i] * len(chunk)
-        rows, sums = acc.update(np.array(rows_s), np.concatenate(rows_x))
+            at += list(range(pos[i] - len(chunk), pos[i]))
+        rows, ends, sums = acc.update_with_ends(np.array(rows_s), np.concatenate(rows_x))
         assert np.all(np.diff(rows) > 0)
+        # Each completed window ends at its row's frame index in its stream.
+        assert ends.tolist() == [at[r] for r in rows.tolist()]
         for r, m in zip(rows.tolist(), sums.moments, strict=True):
             got[owner[r]].append(m)
     for i, c in enumerate(curves):
@@ -152,6 +156,8 @@ def test_accumulator_rejects_unopened_slots_and_bad_shapes() -> None:
 def test_occurrence_rank() -> None:
     np.testing.assert_array_equal(occurrence_rank(np.array([3, 1, 3, 3, 1, 7])), [0, 0, 1, 2, 1, 0])
     assert occurrence_rank(np.zeros(0, dtype=int)).size == 0
+    starts, counts, slots = slot_runs(np.array([1, 1, 3, 3, 3, 7]))
+    assert (starts.tolist(), counts.tolist(), slots.tolist()) == ([0, 2, 5], [2, 3, 1], [1, 3, 7])
 
 
 def test_log_features_are_scale_free_except_m0_and_centroid() -> None:
