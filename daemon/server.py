@@ -639,7 +639,7 @@ class Server:
                 preds, errors, stats = self.pipeline.process(blocks, now=self.clock())
                 self._publish_results(preds, errors, stats, batch)
                 if batch.declaring:
-                    self._remember(batch.declaring, errors)
+                    self._remember(batch.declaring, errors + [e.event() for e in non_finite])
         except Exception:
             metrics.internal_error("batch")
             self._log_exception(

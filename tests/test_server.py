@@ -561,6 +561,48 @@ def test_a_declaration_inside_a_batch_sets_the_width_of_what_follows(
         server._close()
 
 
+def test_a_refused_declaration_is_not_remembered_for_reloads(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    """A message that re-declares channels but holds NaN is refused as a whole: what the
+    stream declared before is what a reload re-declares."""
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    server = Server(make_config(tiny_bundle, http_bind=""))
+    server.start()
+    try:
+        from motiond.daemon.server import _Batch
+
+        first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
+        server._process(server._accept(first, time.perf_counter(), _Batch()))
+        bad = full[1:2].copy()
+        bad[0, 3] = np.nan
+        renamed = list(reversed(golf.channels))
+        second = msgpack.packb(
+            {
+                "v": 1,
+                "stream": "s",
+                "seq": 1,
+                "t": 1 / 120,
+                "frames": np.ascontiguousarray(bad[:, ::-1]).tobytes(),
+                "channels": renamed,
+                "rate": 100.0,
+            }
+        )
+        other = encode_ingest("t", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
+        batch = server._accept(second, time.perf_counter(), _Batch())
+        # With another stream's good message in the same batch, the pipeline runs.
+        server._process(server._accept(other, time.perf_counter(), batch))
+        assert metric(server, "motiond_messages_rejected_total", reason="non_finite") == 1
+        assert server._declared["t"].channels == tuple(golf.channels)
+        declared = server._declared["s"]
+        assert declared.channels == tuple(golf.channels)
+        assert declared.rate == 120.0
+    finally:
+        server.stop()
+        server._close()
+
+
 def test_an_exception_in_a_batch_is_counted_and_survived(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
