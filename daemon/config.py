@@ -229,6 +229,20 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         "largest ingest message (ZMQ_MAXMSGSIZE: a peer sending more is disconnected)",
         minimum=64,
     ),
+    Setting(
+        "shard_count",
+        int,
+        1,
+        "daemons sharing the streams by CRC-32 of the stream id (docs/protocol.md)",
+        minimum=1,
+    ),
+    Setting(
+        "shard_index",
+        int,
+        0,
+        "which of them this daemon is (0 .. shard_count - 1); other streams are refused",
+        minimum=0,
+    ),
     Setting("max_frames_per_message", int, 256, "most frames in one ingest message", minimum=1),
     Setting("batch_max_frames", int, 4096, "most frames per onnxruntime call", minimum=1),
     Setting(
@@ -288,6 +302,8 @@ class DaemonConfig:
     stream_ttl_seconds: float
     max_streams: int
     max_message_bytes: int
+    shard_count: int
+    shard_index: int
     max_frames_per_message: int
     batch_max_frames: int
     rcvhwm: int
@@ -526,6 +542,12 @@ def _check_together(values: Mapping[str, Any], origin: Mapping[str, _Source]) ->
             f"hop_seconds {hop} ({origin['hop_seconds']}) is longer than window_seconds "
             f"{window} ({origin['window_seconds']}): frames between windows would never be "
             "classified; use a hop <= the window"
+        )
+    index, count = values["shard_index"], values["shard_count"]
+    if index >= count:
+        raise ConfigError(
+            f"shard_index {index} ({origin['shard_index']}) is not below shard_count {count} "
+            f"({origin['shard_count']}): the shards are numbered 0 .. {count - 1}"
         )
     key, allow = values["curve_secret_key"], values["curve_allow_dir"]
     if key and not allow:

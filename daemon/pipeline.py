@@ -42,8 +42,10 @@ from motiond.daemon.protocol import (
     OUT_OF_ORDER,
     RATE_UNSUPPORTED,
     TOO_MANY_STREAMS,
+    WRONG_SHARD,
     WRONG_SIZE,
     FrameBlock,
+    shard_of,
 )
 from motiond.errors import ConfigError, SpecError
 from motiond.models.multistream import MultiStreamPreprocessor
@@ -92,6 +94,10 @@ class PipelineSettings:
         Seconds without a message after which a stream is evicted.
     batch_max_frames : int
         Most feature frames per onnxruntime call.
+    shard_index, shard_count : int
+        This daemon is shard ``shard_index`` of ``shard_count`` sharing the
+        streams: new streams whose :func:`~motiond.daemon.protocol.shard_of`
+        is another are refused (1: take every stream).
     """
 
     window: int | None = None
@@ -103,6 +109,8 @@ class PipelineSettings:
     max_streams: int = 10000
     stream_ttl: float = 60.0
     batch_max_frames: int = 4096
+    shard_index: int = 0
+    shard_count: int = 1
 
     def __post_init__(self) -> None:
         if self.publish_mode not in ("every", "change"):
@@ -114,6 +122,11 @@ class PipelineSettings:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.stream_ttl <= 0:
             raise ConfigError(f"stream_ttl must be > 0 seconds, got {self.stream_ttl!r}")
+        if self.shard_count < 1 or not 0 <= self.shard_index < self.shard_count:
+            raise ConfigError(
+                f"shard_index must be in 0..shard_count - 1 and shard_count >= 1, got "
+                f"{self.shard_index!r} of {self.shard_count!r}"
+            )
 
 
 @dataclass
@@ -253,6 +266,13 @@ class Pipeline:
         return cols
 
     def _open(self, stream: str, block: FrameBlock, now: float) -> _Stream:
+        shards = self.settings.shard_count
+        if shards > 1 and (home := shard_of(stream, shards)) != self.settings.shard_index:
+            raise _Reject(
+                WRONG_SHARD,
+                f"stream {stream!r} belongs to shard {home} of {shards} (CRC-32 of its id mod "
+                f"{shards}); this daemon is shard {self.settings.shard_index}: send it there",
+            )
         if len(self._streams) >= self.settings.max_streams:
             raise _Reject(
                 TOO_MANY_STREAMS,

@@ -20,12 +20,16 @@ be read) and ``status/``. The trailing ``/`` makes subscriptions prefix-safe:
 subscribing to ``motion/s1/`` does not also deliver ``motion/s10/``.
 
 No pickle and no msgpack-numpy: frames travel as raw little-endian float32.
+
+Several daemons share the streams by :func:`shard_of`: a stream always goes
+to the same one, since its windows live in that process.
 """
 
 from __future__ import annotations
 
 import math
 import uuid
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final, NoReturn, TypeGuard
@@ -60,6 +64,7 @@ __all__ = [
     "motion_topic",
     "new_session_id",
     "reject_non_finite",
+    "shard_of",
 ]
 
 PROTOCOL_VERSION: Final = 1
@@ -89,6 +94,7 @@ OUT_OF_ORDER: Final = "out_of_order"
 TOO_MANY_STREAMS: Final = "too_many_streams"
 CHANNELS_MISMATCH: Final = "channels_mismatch"
 RATE_UNSUPPORTED: Final = "rate_unsupported"
+WRONG_SHARD: Final = "wrong_shard"
 
 #: The reasons :func:`decode_ingest` raises.
 DECODE_REASONS: Final = (
@@ -109,6 +115,7 @@ REJECT_REASONS: Final = (
     TOO_MANY_STREAMS,
     CHANNELS_MISMATCH,
     RATE_UNSUPPORTED,
+    WRONG_SHARD,
 )
 _REASONS = frozenset(REJECT_REASONS)
 
@@ -231,6 +238,29 @@ def check_stream_id(stream: object) -> str:
         BAD_TYPE,
         f"'stream' must be a string of 1..{MAX_STREAM_ID} printable characters without '/'; {why}",
     )
+
+
+def shard_of(stream: str, shards: int) -> int:
+    """The daemon, of ``shards`` sharing the streams, that holds ``stream``.
+
+    CRC-32 (the zlib / gzip / PNG checksum) of the id's UTF-8 bytes, modulo
+    ``shards``: every language has it, so producers route alike.
+
+    Parameters
+    ----------
+    stream : str
+        A stream id.
+    shards : int
+        Number of daemons, >= 1.
+
+    Returns
+    -------
+    int
+        In ``0 .. shards - 1``.
+    """
+    if shards < 1:
+        raise ValueError(f"shards must be >= 1, got {shards}")
+    return zlib.crc32(stream.encode("utf-8")) % shards
 
 
 def _is_int(value: object) -> TypeGuard[int]:

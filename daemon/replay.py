@@ -1,7 +1,9 @@
 """``motiond replay``: send motion files to a daemon as live skeleton streams.
 
 Stream i replays file ``i % len(files)`` over one PUSH socket connected to the
-daemon's ingest endpoint. Each stream's first message declares its channels
+daemon's ingest endpoint; given several endpoints (daemons sharing the
+streams), each stream goes to the one :func:`~motiond.daemon.protocol.shard_of`
+names. Each stream's first message declares its channels
 and frame rate; every message carries ``frames_per_message`` frames (the last
 of a file may carry fewer). With ``rate="realtime"`` each message leaves when
 its last frame would have been captured, on one monotonic schedule for all
@@ -25,7 +27,7 @@ import numpy as np
 import zmq
 from numpy.typing import NDArray
 
-from motiond.daemon.protocol import check_stream_id, encode_ingest
+from motiond.daemon.protocol import check_stream_id, encode_ingest, shard_of
 from motiond.daemon.security import CurveClient, apply_client
 from motiond.errors import ConfigError, FrameError, MotiondError
 from motiond.models.motion import Motion
@@ -83,6 +85,7 @@ class _Stream:
     channels: tuple[str, ...]
     rate: float
     offset: float  # seconds after the start at which this stream's first frame is captured
+    shard: int  # index of the endpoint (daemon) it goes to
     pos: int = 0  # next frame of the file
     sent: int = 0  # frames sent so far (across loops): the time axis
     seq: int = 0
@@ -113,7 +116,7 @@ def _send(sock: zmq.Socket[Any], data: bytes, to: str, timeout: float) -> None:
 
 def replay(
     sources: Sequence[str | Path | Motion],
-    to: str,
+    to: str | Sequence[str],
     *,
     streams: int = 1,
     rate: str = "realtime",
@@ -132,8 +135,10 @@ def replay(
     ----------
     sources : sequence of paths or Motion
         Motion files (any format of ``load_motion``) or motions.
-    to : str
-        The daemon's ingest endpoint (``tcp://127.0.0.1:5555``).
+    to : str or sequence of str
+        The daemon's ingest endpoint (``tcp://127.0.0.1:5555``), or the
+        endpoints of daemons sharing the streams, in shard order: stream
+        ``id`` goes to ``to[shard_of(id, len(to))]``.
     streams : int
         Number of streams; stream i replays ``sources[i % len(sources)]``.
     rate : {"realtime", "max"}
@@ -168,6 +173,9 @@ def replay(
     """
     if not sources:
         raise ConfigError("replay needs at least one motion file")
+    endpoints = [to] if isinstance(to, str) else list(to)
+    if not endpoints:
+        raise ConfigError("replay needs at least one endpoint to send to")
     if rate not in RATES:
         raise ConfigError(f"rate must be one of {RATES}, got {rate!r}")
     if streams < 1 or frames_per_message < 1:
@@ -191,15 +199,20 @@ def replay(
                 channels=motions[j].channels,
                 rate=motions[j].frame_rate,
                 offset=period * i / streams,
+                shard=shard_of(stream_id, len(endpoints)),
             )
         )
 
     ctx = context or zmq.Context()
-    sock = ctx.socket(zmq.PUSH)
-    sock.linger = int(send_timeout * 1000)  # deliver what is queued, within the timeout
-    if curve is not None:
-        apply_client(sock, curve.server_public, curve.client_public, curve.client_secret)
-    sock.connect(to)
+    socks = []
+    for endpoint in endpoints:
+        # One socket per daemon: PUSH would round-robin one socket's messages.
+        sock = ctx.socket(zmq.PUSH)
+        sock.linger = int(send_timeout * 1000)  # deliver what is queued, within the timeout
+        if curve is not None:
+            apply_client(sock, curve.server_public, curve.client_public, curve.client_secret)
+        sock.connect(endpoint)
+        socks.append(sock)
     messages = frames = 0
     interrupted = False
     wall0 = time.time()
@@ -234,7 +247,7 @@ def replay(
                 channels=s.channels if first else None,
                 rate=s.rate if first else None,
             )
-            _send(sock, data, to, send_timeout)
+            _send(socks[s.shard], data, endpoints[s.shard], send_timeout)
             last_send = time.monotonic()
             messages += 1
             frames += len(block)
@@ -250,10 +263,12 @@ def replay(
     except KeyboardInterrupt:
         interrupted = True
     except DeliveryError:
-        sock.linger = 0  # nobody takes the queue: do not wait for it
+        for sock in socks:
+            sock.linger = 0  # nobody takes the queue: do not wait for it
         raise
     finally:
-        sock.close()
+        for sock in socks:
+            sock.close()
         if context is None:
             ctx.term()
     return ReplayStats(

@@ -121,6 +121,8 @@ def pipeline_settings(config: DaemonConfig, model: Model) -> PipelineSettings:
         max_streams=config.max_streams,
         stream_ttl=config.stream_ttl_seconds,
         batch_max_frames=config.batch_max_frames,
+        shard_index=config.shard_index,
+        shard_count=config.shard_count,
     )
 
 
@@ -133,7 +135,8 @@ def smoke_test(model: Model, settings: PipelineSettings) -> None:
         If no prediction comes out, or one is not finite (the bundle loads
         but cannot classify).
     """
-    scratch = Pipeline(model, settings)
+    # The scratch stream is not a client's: whichever shard this daemon is, it is taken.
+    scratch = Pipeline(model, replace(settings, shard_index=0, shard_count=1))
     n = math.ceil((scratch.window + scratch.hop) * model.input_rate / model.rate) + 16
     zeros = np.zeros((n, len(model.channels)), dtype=np.float32)
     preds, errors, _ = scratch.process([FrameBlock("smoke-test", 0, 0.0, zeros)])
@@ -431,6 +434,7 @@ class Server:
                 "model": info,
                 "session": self.session,
                 "curve": config.curve,
+                "shard": [config.shard_index, config.shard_count],
             },
         )
 

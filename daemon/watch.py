@@ -1,6 +1,7 @@
 """``motiond watch``: subscribe to a daemon and print its predictions.
 
-A SUB socket connects to the daemon's publish endpoint and subscribes to
+A SUB socket connects to the daemon's publish endpoint (or to those of
+several daemons sharing the streams) and subscribes to
 ``motion/<stream>/`` (or every ``motion/``), ``status/``, and with ``errors``
 ``error/``. Each prediction is one line (or one JSON object). Predictions
 carry a per-stream ``seq``; a jump means PUB dropped messages for this
@@ -16,7 +17,7 @@ import json
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -24,7 +25,7 @@ import zmq
 
 from motiond.daemon.protocol import STATUS_TOPIC, decode_published, motion_topic
 from motiond.daemon.security import CurveClient, apply_client
-from motiond.errors import FrameError
+from motiond.errors import ConfigError, FrameError
 
 __all__ = ["WatchStats", "format_error", "format_prediction", "watch"]
 
@@ -99,7 +100,7 @@ def _topics(stream: str | None, errors: bool) -> Iterable[bytes]:
 
 
 def watch(
-    address: str,
+    address: str | Sequence[str],
     *,
     stream: str | None = None,
     errors: bool = False,
@@ -116,8 +117,8 @@ def watch(
 
     Parameters
     ----------
-    address : str
-        The daemon's publish endpoint (``tcp://127.0.0.1:5556``).
+    address : str or sequence of str
+        The daemon's publish endpoint (``tcp://127.0.0.1:5556``), or several.
     stream : str, optional
         Only this stream (default: every stream).
     errors : bool
@@ -142,6 +143,9 @@ def watch(
     -------
     WatchStats
     """
+    endpoints = [address] if isinstance(address, str) else list(address)
+    if not endpoints:
+        raise ConfigError("watch needs at least one endpoint to subscribe to")
     out = out or sys.stdout
     err = err or sys.stderr
     stats = WatchStats()
@@ -154,7 +158,8 @@ def watch(
         apply_client(sock, curve.server_public, curve.client_public, curve.client_secret)
     for topic in _topics(stream, errors):
         sock.subscribe(topic)
-    sock.connect(address)
+    for endpoint in endpoints:
+        sock.connect(endpoint)
     deadline = None if timeout is None else time.monotonic() + timeout
     try:
         while count is None or stats.predictions < count:

@@ -220,6 +220,10 @@ def test_rules_across_settings(tmp_path: Path) -> None:
     assert only_sub.ingest_connect == ("tcp://cam:7000",)
     with pytest.raises(ConfigError, match=r"hop_seconds 2.0 .* longer than window_seconds 1.0"):
         load_config(None, {"MOTIOND_WINDOW_SECONDS": "1", "MOTIOND_HOP_SECONDS": "2"}, BASE)
+    with pytest.raises(ConfigError, match=r"shard_index 2 \(environment .*below shard_count 2"):
+        load_config(None, {"MOTIOND_SHARD_INDEX": "2"}, {**BASE, "shard_count": 2})
+    second = load_config(None, {"MOTIOND_SHARD_INDEX": "1"}, {**BASE, "shard_count": 2})
+    assert (second.shard_index, second.shard_count) == (1, 2)
     with pytest.raises(ConfigError, match=r"curve_allow_dir is\s+empty"):
         load_config(None, {}, {**BASE, "curve_secret_key": "server.key_secret"})
     with pytest.raises(ConfigError, match=r"curve_secret_key is\s+empty"):

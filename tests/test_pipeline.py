@@ -15,7 +15,9 @@ from motiond.daemon.protocol import (
     OUT_OF_ORDER,
     RATE_UNSUPPORTED,
     TOO_MANY_STREAMS,
+    WRONG_SHARD,
     FrameBlock,
+    shard_of,
 )
 from motiond.errors import ConfigError
 from motiond.models.motion import Motion
@@ -174,6 +176,41 @@ def test_bad_blocks_are_rejected_without_touching_any_stream(
     assert reasons == [OUT_OF_ORDER, OUT_OF_ORDER, TOO_MANY_STREAMS]
     assert [p.label for p in got] == [p.label for p in clean]
     assert [p.distance for p in got] == [p.distance for p in clean]
+
+
+def test_a_shard_takes_only_its_own_streams(model: Model, motions: dict[str, Motion]) -> None:
+    sit = _model_frames(model, motions["sit"])
+    ids = [f"cam{i}" for i in range(12)]
+    home = {s: shard_of(s, 3) for s in ids}
+    assert set(home.values()) == {0, 1, 2}  # the ids cover every shard
+    pipe = Pipeline(model, PipelineSettings(shard_index=1, shard_count=3))
+    _, errors, stats = pipe.process([FrameBlock(s, 0, 0.0, sit[:1], None, None) for s in ids])
+    assert sorted(pipe.stream_ids()) == sorted(s for s in ids if home[s] == 1)
+    assert [e.stream for e in errors] == [s for s in ids if home[s] != 1]
+    assert {e.reason for e in errors} == {WRONG_SHARD}
+    assert stats.rejected[WRONG_SHARD] == len(errors)
+    wrong = next(e for e in errors if home[e.stream] == 2)
+    assert "belongs to shard 2 of 3" in wrong.detail
+    # A stream of this shard is unaffected by the refused ones beside it.
+    alone = _feed(Pipeline(model), "cam-own", sit)
+    own = next(s for s in ids if home[s] == 1)
+    mixed = Pipeline(model, PipelineSettings(shard_index=1, shard_count=3))
+    others = [s for s in ids if home[s] != 1]
+    got = []
+    for t in range(len(sit)):
+        blocks = [FrameBlock(own, t, t / 120, sit[t : t + 1], None, None)]
+        blocks += [FrameBlock(o, t, t / 120, sit[t : t + 1], None, None) for o in others[:2]]
+        preds, errors, _ = mixed.process(blocks)
+        assert [e.reason for e in errors] == [WRONG_SHARD, WRONG_SHARD]
+        got += preds
+    got += mixed.flush(own)[0]
+    assert [(p.label, p.distance) for p in got] == [(p.label, p.distance) for p in alone]
+
+
+def test_shard_settings_are_checked() -> None:
+    for index, count in ((1, 1), (-1, 2), (0, 0)):
+        with pytest.raises(ConfigError, match="shard_index"):
+            PipelineSettings(shard_index=index, shard_count=count)
 
 
 def test_channel_and_rate_errors(model: Model) -> None:

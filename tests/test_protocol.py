@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import re
+import zlib
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -14,6 +17,8 @@ from hypothesis import strategies as st
 from motiond.daemon import protocol as p
 from motiond.daemon.events import ErrorEvent, Prediction
 from motiond.errors import FrameError
+
+DOCS_PROTOCOL = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
 D = 3
 MODEL = {"name": "cmu9", "version": "3", "sha256": "ab" * 32}
@@ -199,7 +204,13 @@ def test_every_decode_reason_is_exercised() -> None:
 def test_reason_sets() -> None:
     assert len(set(p.REJECT_REASONS)) == len(p.REJECT_REASONS)
     assert set(p.DECODE_REASONS) < set(p.REJECT_REASONS)
-    for reason in ("out_of_order", "too_many_streams", "channels_mismatch", "rate_unsupported"):
+    for reason in (
+        "out_of_order",
+        "too_many_streams",
+        "channels_mismatch",
+        "rate_unsupported",
+        "wrong_shard",
+    ):
         assert reason in p.REJECT_REASONS
     with pytest.raises(ValueError, match="unknown rejection reason"):
         p.IngestError("whatever", "x")
@@ -352,6 +363,29 @@ def test_corrupted_messages_only_raise_frame_errors(data: st.DataObject) -> None
         raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(raw)))
     _only_frame_errors(bytes(raw[:cut]))
+
+
+def test_shard_of_matches_the_documented_vectors() -> None:
+    # The table in docs/protocol.md is what producers in other languages check against.
+    text = DOCS_PROTOCOL.read_text()
+    rows = re.findall(r"^\| `([^`]+)` \| (\d+) \| (\d) \| (\d) \|$", text, re.MULTILINE)
+    assert len(rows) >= 4
+    for stream, crc, of2, of3 in rows:
+        assert zlib.crc32(stream.encode()) == int(crc)
+        assert (p.shard_of(stream, 2), p.shard_of(stream, 3)) == (int(of2), int(of3))
+
+
+@given(st.text(min_size=1, max_size=40), st.integers(1, 64))
+def test_shard_of_is_in_range_and_one_shard_takes_all(stream: str, n: int) -> None:
+    assert 0 <= p.shard_of(stream, n) < n
+    assert p.shard_of(stream, 1) == 0
+
+
+def test_shard_of_spreads_streams() -> None:
+    counts = np.bincount([p.shard_of(f"cam-{i}", 4) for i in range(4000)], minlength=4)
+    assert counts.min() > 900, counts  # 1000 expected per shard
+    with pytest.raises(ValueError, match="shards must be >= 1"):
+        p.shard_of("x", 0)
 
 
 @given(stream_ids, stream_ids)

@@ -11,7 +11,7 @@ import pytest
 import zmq
 
 from motiond.cli import main
-from motiond.daemon.protocol import FrameBlock, decode_ingest
+from motiond.daemon.protocol import FrameBlock, decode_ingest, shard_of
 from motiond.daemon.replay import DeliveryError, ReplayStats, format_stats, replay
 from motiond.errors import ConfigError
 from motiond.models.motion import Motion
@@ -112,6 +112,25 @@ def test_realtime_pacing_interleaves_streams(pull) -> None:
     assert stats.frames == 40
 
 
+def test_streams_go_to_their_shard(context, pull) -> None:
+    first, a = pull
+    second = context.socket(zmq.PULL)
+    second.linger = 0
+    b = f"tcp://127.0.0.1:{second.bind_to_random_port('tcp://127.0.0.1')}"
+    thread, result = run_in_thread(
+        sources=[short_motion()], to=[a, b], streams=8, rate="max", frames_per_message=5
+    )
+    got = [by_stream(receive_all(sock, thread, 2)) for sock in (first, second)]
+    thread.join(5)
+    second.close()
+    assert "error" not in result, result.get("error")
+    ids = [f"replay-{i}" for i in range(8)]
+    for shard in (0, 1):
+        assert sorted(got[shard]) == sorted(s for s in ids if shard_of(s, 2) == shard)
+        assert all(len(blocks) == 4 for blocks in got[shard].values())  # 20 frames, 5 each
+    assert min(len(got[0]), len(got[1])) > 0  # these ids fall on both shards
+
+
 def test_loop_runs_for_the_duration(pull) -> None:
     sock, address = pull
     thread, result = run_in_thread(
@@ -155,6 +174,8 @@ def test_argument_errors() -> None:
         replay([short_motion()], "tcp://127.0.0.1:1", stream_prefix="a/b")
     with pytest.raises(ConfigError, match="rate"):
         replay([short_motion()], "tcp://127.0.0.1:1", rate="fast")
+    with pytest.raises(ConfigError, match="at least one endpoint"):
+        replay([short_motion()], [])
 
 
 @pytest.mark.data

@@ -42,7 +42,7 @@ from motiond.daemon.events import Prediction
 from motiond.daemon.model import load_model
 from motiond.daemon.notify import notify, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline
-from motiond.daemon.protocol import FrameBlock, decode_published, encode_ingest
+from motiond.daemon.protocol import FrameBlock, decode_published, encode_ingest, shard_of
 from motiond.daemon.replay import replay
 from motiond.daemon.security import CurveClient, apply_client, load_curve_client
 from motiond.daemon.server import Server, pipeline_settings
@@ -378,6 +378,70 @@ def raw_message(**fields: Any) -> bytes:
 
 def zeros(k: int, d: int = 50) -> bytes:
     return np.zeros((k, d), dtype="<f4").tobytes()
+
+
+def test_two_shards_share_the_streams(
+    tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]
+) -> None:
+    """Two daemons as shards 0 and 1 of 2: replay routes each stream to its own, each
+    classifies it as one daemon alone would, and a stream sent to the wrong one is refused."""
+    paths = [p for p, _ in tiny_held_out]
+    ids = [f"replay-{i}" for i in range(6)]
+    home = {s: shard_of(s, 2) for s in ids}
+    assert set(home.values()) == {0, 1}
+    ctx = zmq.Context()
+    try:
+        with contextlib.ExitStack() as stack:
+            servers = [
+                stack.enter_context(serving(make_config(tiny_bundle, shard_index=i, shard_count=2)))
+                for i in (0, 1)
+            ]
+            subs = [Subscriber.connect(ctx, str(srv.publish_endpoint)) for srv in servers]
+            pushes = []
+            for srv, sub in zip(servers, subs, strict=True):
+                push = ctx.socket(zmq.PUSH)
+                push.linger = 0
+                push.connect(srv.ingest_endpoints[0])
+                wait_subscribed(srv, push, sub)
+                pushes.append(push)
+            replay(
+                paths,
+                [srv.ingest_endpoints[0] for srv in servers],
+                streams=len(ids),
+                rate="max",
+                frames_per_message=8,
+                context=ctx,
+                send_timeout=5.0,
+            )
+            blocks = [
+                b
+                for i, stream in enumerate(ids)
+                for b in blocks_of(load_motion(paths[i % len(paths)]), stream, 8)
+            ]
+            expected = offline(tiny_bundle, make_config(tiny_bundle), blocks)
+            for shard, sub in enumerate(subs):
+                mine = [s for s in ids if home[s] == shard]
+                n = sum(len(expected[s]) for s in mine)
+                sub.collect(lambda sub=sub, n=n: len(sub.motion) >= n, what=f"{n} predictions")
+                sub.quiet()
+                got = sub.by_stream()
+                assert sorted(got) == sorted(mine)
+                for stream in mine:
+                    assert_same(got[stream], expected[stream])
+                assert sub.errors == []
+            # A stream of shard 1 sent to shard 0: refused there, with the right shard named.
+            stray = next(s for s in ids if home[s] == 1)
+            pushes[0].send(encode(blocks_of(load_motion(paths[0]), stray, 8)[0]))
+            subs[0].collect(lambda: bool(subs[0].errors), what="the wrong_shard error")
+            topic, payload = subs[0].errors[0]
+            assert payload["reason"] == "wrong_shard"
+            assert "belongs to shard 1 of 2" in payload["detail"]
+            assert topic == b"error/" + payload["stream"].encode() + b"/"
+            assert metric(servers[0], "motiond_messages_rejected_total", reason="wrong_shard") == 1
+            assert servers[0].pipeline is not None
+            assert sorted(servers[0].pipeline.stream_ids()) == [s for s in ids if home[s] == 0]
+    finally:
+        ctx.destroy(linger=0)
 
 
 def test_bad_input_is_rejected_and_changes_no_good_stream(

@@ -14,6 +14,7 @@ from motiond.cli import main
 from motiond.daemon.events import ErrorEvent, Prediction
 from motiond.daemon.protocol import encode_error, encode_prediction, encode_status
 from motiond.daemon.watch import WatchStats, watch
+from motiond.errors import ConfigError
 
 MODEL = {"name": "cmu9", "version": "3", "sha256": "ab" * 32}
 WAIT_MS = 3000
@@ -45,7 +46,7 @@ def xpub(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
     return sock, f"tcp://127.0.0.1:{port}"
 
 
-def start_watch(address: str, **kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
+def start_watch(address: str | list[str], **kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
     out, err = io.StringIO(), io.StringIO()
     result: dict[str, Any] = {"out": out, "err": err}
     kwargs.setdefault("timeout", 5.0)
@@ -123,6 +124,26 @@ def test_one_stream_json_and_restarts(xpub) -> None:
     assert "skipped a message" in err
     assert stats.undecodable == 1
     assert stats.gaps == 0
+
+
+def test_watches_several_daemons(context, xpub) -> None:
+    first, a = xpub
+    second = context.socket(zmq.XPUB)
+    second.linger = 0
+    b = f"tcp://127.0.0.1:{second.bind_to_random_port('tcp://127.0.0.1')}"
+    thread, result = start_watch([a, b], count=4)
+    for sock in (first, second):
+        assert wait_for_subscriptions(sock, 2) == [b"motion/", b"status/"]
+    first.send_multipart(prediction("s1", 0))
+    second.send_multipart(prediction("s2", 0))
+    first.send_multipart(prediction("s1", 1))
+    second.send_multipart(prediction("s2", 1))
+    stats, out, _ = finish(thread, result)
+    second.close()
+    assert sorted(line.split()[0] for line in out.splitlines()) == ["s1", "s1", "s2", "s2"]
+    assert (stats.predictions, stats.gaps, stats.streams) == (4, 0, {"s1", "s2"})
+    with pytest.raises(ConfigError, match="at least one endpoint"):
+        watch([], timeout=0.1)
 
 
 def test_timeout(xpub) -> None:

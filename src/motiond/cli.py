@@ -330,7 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("files", nargs="+", metavar="FILE", help="motion files (.amc .bvh .csv .npz)")
     p.add_argument(
-        "--to", required=True, metavar="ADDR", help="the daemon's ingest endpoint (tcp://host:5555)"
+        "--to",
+        required=True,
+        action="append",
+        metavar="ADDR",
+        help="the daemon's ingest endpoint (tcp://host:5555); repeat for daemons sharing the "
+        "streams, in shard order",
     )
     p.add_argument("--streams", type=int, default=1, metavar="N", help="number of streams (1)")
     p.add_argument(
@@ -360,8 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--from",
         dest="address",
         required=True,
+        action="append",
         metavar="ADDR",
-        help="the daemon's publish endpoint (tcp://host:5556)",
+        help="the daemon's publish endpoint (tcp://host:5556); repeat for several daemons",
     )
     p.add_argument("--stream", metavar="ID", help="only this stream")
     p.add_argument("--errors", action="store_true", help="also print rejected inputs")
