@@ -527,15 +527,19 @@ class Pipeline:
         k = self.smoothing
         if k <= 1:
             return label
-        st.recent.append(label)
-        while len(st.recent) > k:
-            st.recent.popleft()
-        counts = Counter(st.recent)
+        recent = st.recent
+        recent.append(label)
+        while len(recent) > k:
+            recent.popleft()
+        # A dict, not a Counter: k is small and this runs once per window of every stream.
+        counts: dict[str, int] = {}
+        for lab in recent:
+            counts[lab] = counts.get(lab, 0) + 1
         best = max(counts.values())
         # Hysteresis: the published label stays while it ties for the majority.
         if st.published is not None and counts.get(st.published, 0) == best:
             return st.published
-        for lab in reversed(st.recent):
+        for lab in reversed(recent):
             if counts[lab] == best:
                 return lab
         return UNKNOWN

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import itertools
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from motiond.daemon.model import Model, load_model
-from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.pipeline import Pipeline, PipelineSettings, _Stream
 from motiond.daemon.protocol import (
     CHANNELS_MISMATCH,
     OUT_OF_ORDER,
@@ -271,6 +274,32 @@ def test_smoothing_and_publish_on_change(model: Model, motions: dict[str, Motion
     raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
     assert flips <= raw_flips
     assert smooth[-1].label == "sit"
+
+
+def _reference_smoothing(labels: list[str], k: int) -> list[str]:
+    """Majority of the last k; the published label stays while it ties; else the latest tied."""
+    out: list[str] = []
+    for i in range(len(labels)):
+        recent = labels[max(0, i - k + 1) : i + 1]
+        counts = Counter(recent)
+        best = max(counts.values())
+        if out and counts[out[-1]] == best:
+            out.append(out[-1])
+        else:
+            out.append(next(lab for lab in reversed(recent) if counts[lab] == best))
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from(["walk", "run", "sit", "unknown"]), max_size=40), st.integers(1, 7))
+def test_smoothing_is_the_majority_with_hysteresis(model: Model, labels: list[str], k: int) -> None:
+    pipe = Pipeline(model, PipelineSettings(smoothing=k))
+    st_ = _Stream(slot=0, next_seq=0, rate=120.0, columns=None, width=1, t0=0.0)
+    got = []
+    for label in labels:
+        st_.published = pipe._smooth(st_, label)
+        got.append(st_.published)
+    assert got == _reference_smoothing(labels, k)
 
 
 def test_smoothing_defaults_to_the_bundles(model: Model) -> None:
