@@ -33,6 +33,11 @@ Side by side, for 1, 100 and 1000 concurrent streams of single-frame and
 
 The machine is shared: three processes (sender, daemon, receiver) on its cores.
 
+With ``--daemons N`` the daemon is N ``serve`` processes as shards
+(``shard_count`` N), the sender routing each stream to its own as
+``motiond replay`` does; the daemon columns are then their sums. It measures
+scaling out only where the machine has a core per daemon beside the sender's.
+
 Usage::
 
     MOTIOND_DATA=../shared/data .venv/bin/python bench/bench_daemon.py [--model DIR] [--quick]
@@ -70,6 +75,8 @@ from typing import Any
 import msgpack
 import numpy as np
 import zmq
+
+from motiond.daemon.protocol import shard_of
 
 RATE = 120.0
 TRIAL = "14/14_32"  # 2637 frames: streams start at different places of it
@@ -130,13 +137,17 @@ def sender_main(conn: Connection, trial: str) -> None:
         cmd = conn.recv()
         if cmd is None:
             break
-        kind, endpoint, prefix, n_streams, n, k, out_file = cmd
+        kind, endpoints, prefix, n_streams, n, k, out_file = cmd
         streams = build(frames, channels, prefix, n_streams, n, k)
         m = len(streams[0])
-        sock = ctx.socket(zmq.PUSH)
-        sock.linger = 30_000
-        sock.sndtimeo = 30_000
-        sock.connect(endpoint)
+        socks = []
+        for endpoint in endpoints:  # one per daemon; stream i goes to its shard's
+            sock = ctx.socket(zmq.PUSH)
+            sock.linger = 30_000
+            sock.sndtimeo = 30_000
+            sock.connect(endpoint)
+            socks.append(sock)
+        route = [socks[shard_of(f"{prefix}{i}", len(socks))] for i in range(n_streams)]
         time.sleep(0.2)  # the connection
         sent_at = np.zeros((n_streams, m))
         conn.send("ready")
@@ -145,8 +156,8 @@ def sender_main(conn: Connection, trial: str) -> None:
         lag = np.zeros(0)
         if kind == "max":
             for j in range(m):  # round-robin: every stream's message j, then j + 1
-                for s in streams:
-                    sock.send(s[j])
+                for i, s in enumerate(streams):
+                    route[i].send(s[j])
         else:
             # Message j of stream i leaves when its last frame is captured.
             period = k / RATE
@@ -164,10 +175,11 @@ def sender_main(conn: Connection, trial: str) -> None:
                 # Stamp before sending: the send wakes the I/O thread, which may
                 # preempt this one before a stamp taken after it.
                 sent[index] = time.monotonic()
-                sock.send(streams[index // m][index % m])
+                route[index // m].send(streams[index // m][index % m])
             lag = sent - (t0 + flat)
         end = time.monotonic()
-        sock.close()
+        for sock in socks:
+            sock.close()
         np.save(out_file, sent_at)
         if lag.size:
             # Real time kept: the sends spanned the schedule (< 1: the sender fell behind).
@@ -186,10 +198,16 @@ class Sender:
         self.proc.start()
         self.tmp = tempfile.mkdtemp(prefix="motiond-bench-")
 
-    def run(self, kind: str, endpoint: str, prefix: str, n_streams: int, n: int, k: int) -> str:
-        """Have the sender build the messages and connect; returns its result file."""
+    def run(
+        self, kind: str, endpoints: list[str], prefix: str, n_streams: int, n: int, k: int
+    ) -> str:
+        """Have the sender build the messages and connect; returns its result file.
+
+        With several endpoints (daemons as shards) stream ``{prefix}{i}`` goes to
+        ``endpoints[shard_of(id, len(endpoints))]``, as ``motiond replay`` sends it.
+        """
         out = os.path.join(self.tmp, f"{prefix}.npy")
-        self.conn.send((kind, endpoint, prefix, n_streams, n, k, out))
+        self.conn.send((kind, endpoints, prefix, n_streams, n, k, out))
         if not self.conn.poll(600):
             raise RuntimeError("the sender did not get ready")
         assert self.conn.recv() == "ready"
@@ -224,7 +242,7 @@ def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int, validate: bool) 
     pull.setsockopt(zmq.MAXMSGSIZE, 1 << 20)
     pull.bind("tcp://127.0.0.1:*")
     endpoint = pull.getsockopt(zmq.LAST_ENDPOINT).decode()
-    out = sender.run("max", endpoint, "v" if validate else "m", n_streams, n, k)
+    out = sender.run("max", [endpoint], "v" if validate else "m", n_streams, n, k)
     total = n_streams * n
     got = 0
     width: dict[str, int] = {}
@@ -268,12 +286,12 @@ def raw_ceiling(sender: Sender, n_streams: int, n: int, k: int, validate: bool) 
 
 
 class Daemon:
-    def __init__(self, bundle: str) -> None:
+    def __init__(self, bundle: str, shard: int = 0, shards: int = 1) -> None:
         args = [
             sys.executable, "-m", "motiond.cli", "serve", "--model", bundle,
             "--ingest-bind", "tcp://127.0.0.1:*", "--publish-bind", "tcp://127.0.0.1:*",
             "--http-bind", "127.0.0.1:0", "--linger-ms", "0", "--drain-seconds", "0",
-            "--log-format", "json",
+            "--log-format", "json", "--shard-index", str(shard), "--shard-count", str(shards),
         ]  # fmt: skip
         self.proc = subprocess.Popen(
             args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -319,6 +337,9 @@ class Daemon:
                 key = s.name + "".join(f",{k}={v}" for k, v in sorted(s.labels.items()))
                 out[key] = s.value
         return out
+
+    def received(self) -> float:
+        return self.metrics().get("motiond_frames_received_total", 0.0)
 
     def stop(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
@@ -379,27 +400,36 @@ class Row:
 
 
 def paced(
-    daemon: Daemon, sender: Sender, n_streams: int, n: int, k: int, done: dict[int, int]
+    daemons: list[Daemon], sender: Sender, n_streams: int, n: int, k: int, done: dict[int, int]
 ) -> tuple[float, float, float, float, int]:
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.linger = 0
     sub.rcvhwm = 0
     sub.subscribe(b"")
-    sub.connect(daemon.publish)
-    push = ctx.socket(zmq.PUSH)
-    push.linger = 0
-    push.connect(daemon.ingest)
+    pushes = []
+    for d in daemons:
+        sub.connect(d.publish)
+        push = ctx.socket(zmq.PUSH)
+        push.linger = 0
+        push.connect(d.ingest)
+        pushes.append(push)
     deadline = time.monotonic() + 10
-    while not sub.poll(50):  # the subscription is up once a probe's error comes back
+    heard: set[str] = set()  # sessions whose probe errors came: subscribed to every daemon
+    while len(heard) < len(daemons):
         if time.monotonic() > deadline:
             raise RuntimeError("no subscription")
-        push.send(PROBE)
+        for push in pushes:
+            push.send(PROBE)
+        while sub.poll(50):
+            parts = sub.recv_multipart()
+            if parts[0] == b"error//":
+                heard.add(msgpack.unpackb(parts[1])["session"])
     while sub.poll(100):
         sub.recv_multipart()
     expected = n_streams * sum(1 for c in done.values() if c <= n)
-    out = sender.run("paced", daemon.ingest, "p", n_streams, n, k)
-    base = daemon.metrics().get("motiond_frames_received_total", 0.0)
+    out = sender.run("paced", [d.ingest for d in daemons], "p", n_streams, n, k)
+    base = sum(d.received() for d in daemons)
     taken = 0.0
     sender.go()
     received: list[tuple[float, bytes]] = []
@@ -414,13 +444,13 @@ def paced(
         if result is None and sender.conn.poll():
             result = sender.result(out)
             finished = time.monotonic()
-            # What the daemon had taken when the last frame left the sender.
-            taken = daemon.metrics().get("motiond_frames_received_total", 0.0) - base
+            # What the daemons had taken when the last frame left the sender.
+            taken = sum(d.received() for d in daemons) - base
         if finished is not None and time.monotonic() - finished > 5:
             break
     if result is None:
         result = sender.result(out)
-        taken = daemon.metrics().get("motiond_frames_received_total", 0.0) - base
+        taken = sum(d.received() for d in daemons) - base
     _, _, lag, ratio, sent_at = result
     latencies = []
     for now, payload in received:
@@ -428,13 +458,14 @@ def paced(
         i = int(p["stream"][1:])
         j = done[p["frames"]]
         latencies.append(now - sent_at[i, (j - 1) // k])
-    push.close()
+    for push in pushes:
+        push.close()
     sub.close()
     ctx.term()
     lat = np.array(latencies) * 1e3
     if (lat <= 0).any():  # the completing message was sent after its prediction came?
         print(f"warning: {(lat <= 0).sum()} latencies <= 0: the completion map is wrong")
-    # Real time as the sender kept it, times the share of it the daemon had taken.
+    # Real time as the sender kept it, times the share of it the daemons had taken.
     achieved = n_streams * RATE * min(1.0, ratio) * taken / (n_streams * n)
     return (
         achieved,
@@ -445,16 +476,16 @@ def paced(
     )
 
 
-def daemon_max(daemon: Daemon, sender: Sender, n_streams: int, n: int, k: int) -> float:
-    before = daemon.metrics().get("motiond_frames_received_total", 0.0)
+def daemon_max(daemons: list[Daemon], sender: Sender, n_streams: int, n: int, k: int) -> float:
+    before = sum(d.received() for d in daemons)
     total = n_streams * n
-    out = sender.run("max", daemon.ingest, "m", n_streams, n, k)
+    out = sender.run("max", [d.ingest for d in daemons], "m", n_streams, n, k)
     sender.go()
     t_go = time.monotonic()
     prev = time.monotonic()
     while True:
         time.sleep(0.05)
-        got = daemon.metrics().get("motiond_frames_received_total", 0.0) - before
+        got = sum(d.received() for d in daemons) - before
         now = time.monotonic()
         if got >= total:
             break
@@ -486,6 +517,13 @@ def main() -> None:
         "--max-frames", type=int, default=100_000, help="frames of a K=1 throughput run (x3 K>1)"
     )
     parser.add_argument("--quick", action="store_true", help="1 and 100 streams, shorter runs")
+    parser.add_argument(
+        "--daemons",
+        type=int,
+        default=1,
+        metavar="N",
+        help="serve as N shards (shard_count N), each stream sent to its own",
+    )
     args = parser.parse_args()
     if args.quick:
         args.streams = [s for s in args.streams if s <= 100]
@@ -510,19 +548,22 @@ def main() -> None:
                 per_stream = max(k, total // n_streams // k * k)
                 row.ceiling = raw_ceiling(sender, n_streams, per_stream, k, validate=False)
                 row.validated = raw_ceiling(sender, n_streams, per_stream, k, validate=True)
-                daemon = Daemon(bundle)
+                daemons = [Daemon(bundle, i, args.daemons) for i in range(args.daemons)]
                 try:
-                    rss0 = daemon.rss_kb()
+                    rss0 = sum(d.rss_kb() for d in daemons)
                     row.offered = n_streams * RATE
                     row.achieved, row.p50, row.p99, row.lag99, row.predictions = paced(
-                        daemon, sender, n_streams, n_paced, k, done
+                        daemons, sender, n_streams, n_paced, k, done
                     )
-                    m = daemon.metrics()
-                    row.daemon_p99 = bucket_quantile(m, "motiond_end_to_end_latency_seconds", 0.99)
-                    row.kb_per_stream = (daemon.rss_kb() - rss0) / n_streams
-                    row.daemon_max = daemon_max(daemon, sender, n_streams, per_stream, k)
+                    row.daemon_p99 = max(
+                        bucket_quantile(d.metrics(), "motiond_end_to_end_latency_seconds", 0.99)
+                        for d in daemons
+                    )
+                    row.kb_per_stream = (sum(d.rss_kb() for d in daemons) - rss0) / n_streams
+                    row.daemon_max = daemon_max(daemons, sender, n_streams, per_stream, k)
                 finally:
-                    daemon.stop()
+                    for d in daemons:
+                        d.stop()
                 rows.append(row)
                 print(
                     f"  {n_streams} streams, K={k}: ceiling {row.ceiling:,.0f}, daemon "
@@ -539,6 +580,11 @@ def main() -> None:
         f"{zmq.zmq_version()}); model {Path(bundle).name}; trial {TRIAL} at 120 Hz, 62 channels"
     )
     print(f"real-time runs: {args.duration:g} s; throughput runs: {args.max_frames:,} frames (K=1)")
+    if args.daemons > 1:
+        print(
+            f"{args.daemons} daemons as shards: daemon columns are their sum (latency: all "
+            "predictions; daemon p99: the largest of theirs); the ceilings are one process"
+        )
     print()
     head = (
         "| streams | K | raw ceiling frames/s | + validation frames/s | daemon max frames/s | "

@@ -549,6 +549,13 @@ def _check_together(values: Mapping[str, Any], origin: Mapping[str, _Source]) ->
             f"shard_index {index} ({origin['shard_index']}) is not below shard_count {count} "
             f"({origin['shard_count']}): the shards are numbered 0 .. {count - 1}"
         )
+    if count > 1 and values["ingest_connect"]:
+        raise ConfigError(
+            f"shard_count {count} ({origin['shard_count']}) with ingest_connect "
+            f"({origin['ingest_connect']}): a SUB socket receives every stream, so each shard "
+            "would refuse the others' messages; with shards, producers PUSH each stream to its "
+            "own daemon's ingest_bind"
+        )
     key, allow = values["curve_secret_key"], values["curve_allow_dir"]
     if key and not allow:
         raise ConfigError(

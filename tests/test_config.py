@@ -224,6 +224,8 @@ def test_rules_across_settings(tmp_path: Path) -> None:
         load_config(None, {"MOTIOND_SHARD_INDEX": "2"}, {**BASE, "shard_count": 2})
     second = load_config(None, {"MOTIOND_SHARD_INDEX": "1"}, {**BASE, "shard_count": 2})
     assert (second.shard_index, second.shard_count) == (1, 2)
+    with pytest.raises(ConfigError, match=r"shard_count 2 .* with ingest_connect"):
+        load_config(None, {"MOTIOND_INGEST_CONNECT": "tcp://cam:7000"}, {**BASE, "shard_count": 2})
     with pytest.raises(ConfigError, match=r"curve_allow_dir is\s+empty"):
         load_config(None, {}, {**BASE, "curve_secret_key": "server.key_secret"})
     with pytest.raises(ConfigError, match=r"curve_secret_key is\s+empty"):
