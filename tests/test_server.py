@@ -43,7 +43,7 @@ from motiond.daemon.model import load_model
 from motiond.daemon.notify import notify, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline
 from motiond.daemon.protocol import FrameBlock, decode_published, encode_ingest, shard_of
-from motiond.daemon.replay import replay
+from motiond.daemon.replay import ReplayStats, replay
 from motiond.daemon.security import CurveClient, apply_client, load_curve_client
 from motiond.daemon.server import Server, pipeline_settings
 from motiond.models.motion import Motion
@@ -219,6 +219,21 @@ def blocks_of(
     return out
 
 
+def replay_as_fast_as_taken(
+    paths: list[Path], to: str | list[str], streams: int, k: int, ctx: zmq.Context[Any]
+) -> tuple[ReplayStats, list[FrameBlock]]:
+    """``motiond replay`` of ``paths`` as streams ``replay-0 ...``; also the blocks it sent."""
+    stats = replay(
+        paths, to, streams=streams, rate="max", frames_per_message=k, context=ctx, send_timeout=5.0
+    )
+    blocks = [
+        b
+        for i in range(streams)
+        for b in blocks_of(load_motion(paths[i % len(paths)]), f"replay-{i}", k)
+    ]
+    return stats, blocks
+
+
 def encode(block: FrameBlock) -> bytes:
     return encode_ingest(
         block.stream, block.seq, block.time, block.frames, block.channels, block.rate
@@ -294,20 +309,7 @@ def replayed(tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]) -> Iterat
             push.connect(server.ingest_endpoints[0])
             probes = wait_subscribed(server, push, sub)
             paths = [p for p, _ in tiny_held_out]
-            stats = replay(
-                paths,
-                server.ingest_endpoints[0],
-                streams=3,
-                rate="max",
-                frames_per_message=1,
-                context=ctx,
-                send_timeout=5.0,
-            )
-            blocks = [
-                b
-                for i, path in enumerate(paths)
-                for b in blocks_of(load_motion(path), f"replay-{i}", 1)
-            ]
+            stats, blocks = replay_as_fast_as_taken(paths, server.ingest_endpoints[0], 3, 1, ctx)
             stats_offline: list[BatchStats] = []
             expected = offline(tiny_bundle, config, blocks, stats=stats_offline)
             n = sum(len(v) for v in expected.values())
@@ -404,20 +406,8 @@ def test_two_shards_share_the_streams(
                 push.connect(srv.ingest_endpoints[0])
                 wait_subscribed(srv, push, sub)
                 pushes.append(push)
-            replay(
-                paths,
-                [srv.ingest_endpoints[0] for srv in servers],
-                streams=len(ids),
-                rate="max",
-                frames_per_message=8,
-                context=ctx,
-                send_timeout=5.0,
-            )
-            blocks = [
-                b
-                for i, stream in enumerate(ids)
-                for b in blocks_of(load_motion(paths[i % len(paths)]), stream, 8)
-            ]
+            endpoints = [srv.ingest_endpoints[0] for srv in servers]
+            _, blocks = replay_as_fast_as_taken(paths, endpoints, len(ids), 8, ctx)
             expected = offline(tiny_bundle, make_config(tiny_bundle), blocks)
             for shard, sub in enumerate(subs):
                 mine = [s for s in ids if home[s] == shard]
