@@ -265,14 +265,26 @@ class Pipeline:
             return None
         return cols
 
-    def _open(self, stream: str, block: FrameBlock, now: float) -> _Stream:
+    def shard_refusal(self, stream: str) -> str | None:
+        """Why a message of ``stream`` is refused as another shard's (``wrong_shard``), or None.
+
+        None for streams held here and for every stream when there is one shard.
+        """
         shards = self.settings.shard_count
-        if shards > 1 and (home := shard_of(stream, shards)) != self.settings.shard_index:
-            raise _Reject(
-                WRONG_SHARD,
-                f"stream {stream!r} belongs to shard {home} of {shards} (CRC-32 of its id mod "
-                f"{shards}); this daemon is shard {self.settings.shard_index}: send it there",
-            )
+        if shards == 1 or stream in self._streams:
+            return None
+        home = shard_of(stream, shards)
+        if home == self.settings.shard_index:
+            return None
+        return (
+            f"stream {stream!r} belongs to shard {home} of {shards} (CRC-32 of its id mod "
+            f"{shards}); this daemon is shard {self.settings.shard_index}: send it there"
+        )
+
+    def _open(self, stream: str, block: FrameBlock, now: float) -> _Stream:
+        refusal = self.shard_refusal(stream)
+        if refusal is not None:
+            raise _Reject(WRONG_SHARD, refusal)
         if len(self._streams) >= self.settings.max_streams:
             raise _Reject(
                 TOO_MANY_STREAMS,

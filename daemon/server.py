@@ -58,6 +58,8 @@ from motiond.daemon.notify import notify, reloading_states, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline, PipelineSettings
 from motiond.daemon.protocol import (
     UNDECODABLE,
+    WRONG_SHARD,
+    WRONG_SIZE,
     FrameBlock,
     IngestError,
     decode_ingest,
@@ -564,7 +566,7 @@ class Server:
                 continue
             except IngestError as err:
                 batch.messages += 1
-                batch.rejected.append(err)
+                batch.rejected.append(self._foreign(err))
                 return batch
             except Exception:
                 batch.messages += 1
@@ -582,6 +584,20 @@ class Server:
             batch.arrival[block.stream] = arrival
             return batch
         raise AssertionError("decode needed two flushes")  # pragma: no cover
+
+    def _foreign(self, err: IngestError) -> IngestError:
+        """``err``, or ``wrong_shard`` when it is the size error of another shard's stream.
+
+        A stream's first message declares its channels; refused as another shard's, it
+        leaves nothing declared, and its next messages would read as ``wrong_size``.
+        """
+        assert self.pipeline is not None
+        if err.reason != WRONG_SIZE or err.stream is None:
+            return err
+        refusal = self.pipeline.shard_refusal(err.stream)
+        if refusal is None:
+            return err
+        return IngestError(WRONG_SHARD, refusal, stream=err.stream, seq=err.seq)
 
     def _width(self, batch: _Batch, stream: str) -> int:
         """Values per frame of ``stream``'s messages that declare no channels.

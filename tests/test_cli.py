@@ -81,6 +81,12 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert err.startswith("motiond describe: error:")
     assert "asf" in err.lower()
+    missing = tmp_path / "walk.csv"
+    assert main(["replay", str(missing), "--to", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("motiond replay: error:")
+    assert "No such file" in err
+    assert str(missing) in err
 
 
 def test_docs_list_every_option() -> None:

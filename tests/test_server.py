@@ -419,15 +419,19 @@ def test_two_shards_share_the_streams(
                 for stream in mine:
                     assert_same(got[stream], expected[stream])
                 assert sub.errors == []
-            # A stream of shard 1 sent to shard 0: refused there, with the right shard named.
+            # A stream of shard 1 sent to shard 0: refused there, with the right shard named;
+            # its later messages too (they declare nothing: without the shard they would
+            # read as wrong_size).
             stray = next(s for s in ids if home[s] == 1)
-            pushes[0].send(encode(blocks_of(load_motion(paths[0]), stray, 8)[0]))
-            subs[0].collect(lambda: bool(subs[0].errors), what="the wrong_shard error")
+            for block in blocks_of(load_motion(paths[0]), stray, 8)[:3]:
+                pushes[0].send(encode(block))
+            subs[0].collect(lambda: len(subs[0].errors) >= 3, what="the wrong_shard errors")
+            assert [p["reason"] for _, p in subs[0].errors] == ["wrong_shard"] * 3
+            assert [p["seq"] for _, p in subs[0].errors] == [0, 1, 2]
             topic, payload = subs[0].errors[0]
-            assert payload["reason"] == "wrong_shard"
             assert "belongs to shard 1 of 2" in payload["detail"]
             assert topic == b"error/" + payload["stream"].encode() + b"/"
-            assert metric(servers[0], "motiond_messages_rejected_total", reason="wrong_shard") == 1
+            assert metric(servers[0], "motiond_messages_rejected_total", reason="wrong_shard") == 3
             assert servers[0].pipeline is not None
             assert sorted(servers[0].pipeline.stream_ids()) == [s for s in ids if home[s] == 0]
     finally:

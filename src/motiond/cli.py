@@ -405,6 +405,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except BrokenPipeError:  # `motiond describe ... | head`
         return 0
+    except OSError as exc:  # a file named on the command line is missing or unreadable
+        print(f"motiond {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     return code
 
 
