@@ -20,12 +20,16 @@ from motiond.trainer.loader import load_motion
 WAIT_MS = 3000
 
 
-@pytest.fixture
-def pull(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
+def bind_pull(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
     sock = context.socket(zmq.PULL)
     sock.linger = 0
     port = sock.bind_to_random_port("tcp://127.0.0.1")
     return sock, f"tcp://127.0.0.1:{port}"
+
+
+@pytest.fixture
+def pull(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
+    return bind_pull(context)
 
 
 def run_in_thread(**kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
@@ -114,9 +118,7 @@ def test_realtime_pacing_interleaves_streams(pull) -> None:
 
 def test_streams_go_to_their_shard(context, pull) -> None:
     first, a = pull
-    second = context.socket(zmq.PULL)
-    second.linger = 0
-    b = f"tcp://127.0.0.1:{second.bind_to_random_port('tcp://127.0.0.1')}"
+    second, b = bind_pull(context)
     thread, result = run_in_thread(
         sources=[short_motion()], to=[a, b], streams=8, rate="max", frames_per_message=5
     )
