@@ -96,8 +96,9 @@ class PipelineSettings:
         Most feature frames per onnxruntime call.
     shard_index, shard_count : int
         This daemon is shard ``shard_index`` of ``shard_count`` sharing the
-        streams: new streams whose :func:`~motiond.daemon.protocol.shard_of`
-        is another are refused (1: take every stream).
+        streams: messages of streams it does not hold whose
+        :func:`~motiond.daemon.protocol.shard_of` is another are refused
+        (:meth:`Pipeline.shard_refusal`; 1: take every stream).
     """
 
     window: int | None = None
