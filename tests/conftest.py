@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -69,3 +69,19 @@ def context() -> Iterator[zmq.Context[Any]]:
         yield ctx
     finally:
         ctx.destroy(linger=0)
+
+
+Bind = Callable[[int], tuple[zmq.Socket[Any], str]]
+
+
+@pytest.fixture
+def bind(context: zmq.Context[Any]) -> Bind:
+    """``bind(zmq.PULL)``: a socket of that kind on a free 127.0.0.1 port, and its endpoint."""
+
+    def make(kind: int) -> tuple[zmq.Socket[Any], str]:
+        sock = context.socket(kind)
+        sock.linger = 0
+        port = sock.bind_to_random_port("tcp://127.0.0.1")
+        return sock, f"tcp://127.0.0.1:{port}"
+
+    return make

@@ -20,16 +20,9 @@ from motiond.trainer.loader import load_motion
 WAIT_MS = 3000
 
 
-def bind_pull(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
-    sock = context.socket(zmq.PULL)
-    sock.linger = 0
-    port = sock.bind_to_random_port("tcp://127.0.0.1")
-    return sock, f"tcp://127.0.0.1:{port}"
-
-
 @pytest.fixture
-def pull(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
-    return bind_pull(context)
+def pull(bind) -> tuple[zmq.Socket[Any], str]:
+    return bind(zmq.PULL)
 
 
 def run_in_thread(**kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
@@ -116,9 +109,9 @@ def test_realtime_pacing_interleaves_streams(pull) -> None:
     assert stats.frames == 40
 
 
-def test_streams_go_to_their_shard(context, pull) -> None:
+def test_streams_go_to_their_shard(bind, pull) -> None:
     first, a = pull
-    second, b = bind_pull(context)
+    second, b = bind(zmq.PULL)
     thread, result = run_in_thread(
         sources=[short_motion()], to=[a, b], streams=8, rate="max", frames_per_message=5
     )

@@ -37,17 +37,10 @@ def prediction(stream: str, seq: int, label: str = "walk") -> list[bytes]:
     return encode_prediction(pred, session="s-1", model=MODEL)
 
 
-def bind_xpub(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
-    # XPUB shows the subscriptions, so the test publishes only once watch listens.
-    sock = context.socket(zmq.XPUB)
-    sock.linger = 0
-    port = sock.bind_to_random_port("tcp://127.0.0.1")
-    return sock, f"tcp://127.0.0.1:{port}"
-
-
 @pytest.fixture
-def xpub(context: zmq.Context[Any]) -> tuple[zmq.Socket[Any], str]:
-    return bind_xpub(context)
+def xpub(bind) -> tuple[zmq.Socket[Any], str]:
+    # XPUB shows the subscriptions, so the test publishes only once watch listens.
+    return bind(zmq.XPUB)
 
 
 def start_watch(address: str | list[str], **kwargs: Any) -> tuple[threading.Thread, dict[str, Any]]:
@@ -130,9 +123,9 @@ def test_one_stream_json_and_restarts(xpub) -> None:
     assert stats.gaps == 0
 
 
-def test_watches_several_daemons(context, xpub) -> None:
+def test_watches_several_daemons(bind, xpub) -> None:
     first, a = xpub
-    second, b = bind_xpub(context)
+    second, b = bind(zmq.XPUB)
     thread, result = start_watch([a, b], count=4)
     for sock in (first, second):
         assert wait_for_subscriptions(sock, 2) == [b"motion/", b"status/"]
