@@ -177,21 +177,21 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         "window_seconds",
         float,
         None,
-        "window length in seconds (default: the bundle's)",
+        "window length in seconds; must be the bundle's",
         exclusive_minimum=0,
     ),
     Setting(
         "hop_seconds",
         float,
         None,
-        "seconds between a stream's windows (default: the bundle's)",
+        "seconds between a stream's windows",
         exclusive_minimum=0,
     ),
     Setting(
         "smoothing_windows",
         int,
         None,
-        "publish the majority label of a stream's last k windows (1: off; default: the bundle's)",
+        "publish the majority label of a stream's last k windows (1: off)",
         minimum=1,
     ),
     Setting(
@@ -580,7 +580,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "settings", "each also from $MOTIOND_<NAME> or the --config file; see docs/configuration.md"
     )
     for setting in SETTINGS:
-        text = f"{setting.help} (default: {format_default(setting)})"
+        if setting.required:
+            text = f"{setting.help} (required)"
+        elif setting.default is None:
+            text = f"{setting.help} (default: the bundle's)"
+        else:
+            text = f"{setting.help} (default: {format_default(setting)})"
         if setting.type is bool:
             group.add_argument(
                 flag(setting),

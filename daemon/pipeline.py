@@ -209,6 +209,12 @@ class Pipeline:
             )
         if self.hop < 1:
             raise ConfigError(f"hop must be >= 1 frame, got {self.hop}")
+        if self.hop > self.window:
+            raise ConfigError(
+                f"a hop of {self.hop} frames is longer than the bundle's window of "
+                f"{self.window} frames: frames between windows would never be classified; "
+                "use a hop <= the window"
+            )
         self.smoothing = int(self.settings.smoothing or model.smoothing_windows)
         # Per class, the latent space whose invariants a prediction of it reports.
         self._space_index: IntArray = np.array(

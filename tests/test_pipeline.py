@@ -315,6 +315,14 @@ def test_window_must_match_the_bundle(model: Model) -> None:
         PipelineSettings(publish_mode="sometimes")
 
 
+def test_hop_may_not_exceed_the_bundles_window(model: Model) -> None:
+    # Only the hop set: the configuration cannot compare it with a window it does not know.
+    window = model.spec.window
+    assert Pipeline(model, PipelineSettings(hop=window)).hop == window
+    with pytest.raises(ConfigError, match="never be classified"):
+        Pipeline(model, PipelineSettings(hop=window + 1))
+
+
 def test_a_gap_inside_one_call_equals_separate_calls(
     model: Model, motions: dict[str, Motion]
 ) -> None:
