@@ -117,7 +117,7 @@ class DaemonMetrics:
         )
         self.streams_refused = Counter(
             "motiond_streams_refused",
-            "New streams refused because max_streams were held.",
+            "Messages of new streams refused because max_streams were held.",
             registry=registry,
         )
         self.stream_gaps = Counter(

@@ -21,7 +21,7 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike, NDArray
 
 from motiond.errors import BundleError, MotiondError
-from motiond.models.bundle import npz_to_arrays, read_bundle, sha256_bytes
+from motiond.models.bundle import npz_to_arrays, read_bundle
 from motiond.models.preprocess import Preprocessor
 from motiond.models.recognition import FeatureSpec, PrototypeMatcher
 from motiond.trainer.onnx_export import load_session, run_projection, session_metadata
@@ -209,9 +209,7 @@ def load_model(path: str | Path, *, intra_op_threads: int = 1) -> Model:
         version, or pieces that do not fit together.
     """
     bundle = read_bundle(path)
-    root = Path(path)
     files = {name: bundle.read_bytes(name) for name in bundle.files}
-    digest = sha256_bytes((root / "manifest.json").read_bytes())
     return model_from_files(
-        root, bundle.manifest, files, sha256=digest, intra_op_threads=intra_op_threads
+        Path(path), bundle.manifest, files, sha256=bundle.sha256, intra_op_threads=intra_op_threads
     )

@@ -98,7 +98,7 @@ class PipelineSettings:
         This daemon is shard ``shard_index`` of ``shard_count`` sharing the
         streams: messages of streams it does not hold whose
         :func:`~motiond.daemon.protocol.shard_of` is another are refused
-        (:meth:`Pipeline.shard_refusal`; 1: take every stream).
+        (:meth:`Pipeline.refusal`; 1: take every stream).
     """
 
     window: int | None = None
@@ -149,6 +149,8 @@ class BatchStats:
     inference_frames : list of int
         Frames of each onnxruntime call.
     new_streams, refused_streams : int
+    refused : list of int
+        Indices into the blocks of those rejected, in order (one per error).
     """
 
     messages: int = 0
@@ -162,6 +164,7 @@ class BatchStats:
     inference_frames: list[int] = field(default_factory=list)
     new_streams: int = 0
     refused_streams: int = 0
+    refused: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -272,32 +275,37 @@ class Pipeline:
             return None
         return cols
 
-    def shard_refusal(self, stream: str) -> str | None:
-        """Why a message of ``stream`` is refused as another shard's (``wrong_shard``), or None.
+    def refusal(self, stream: str) -> tuple[str, str] | None:
+        """Why a message of ``stream`` cannot open it: ``(reason, detail)``, or None.
 
-        None for streams held here and for every stream when there is one shard.
+        ``wrong_shard`` for another shard's stream, ``too_many_streams`` while
+        ``max_streams`` are held; None for streams held here. The server also
+        asks it for a message it could not decode, whose stream may be one of
+        these: refused, it declared nothing, and its next messages would read
+        as ``wrong_size``.
         """
+        if stream in self._streams:
+            return None
         shards = self.settings.shard_count
-        if shards == 1 or stream in self._streams:
-            return None
-        home = shard_of(stream, shards)
-        if home == self.settings.shard_index:
-            return None
-        return (
-            f"stream {stream!r} belongs to shard {home} of {shards} (CRC-32 of its id mod "
-            f"{shards}); this daemon is shard {self.settings.shard_index}: send it there"
-        )
+        if shards > 1:
+            home = shard_of(stream, shards)
+            if home != self.settings.shard_index:
+                return WRONG_SHARD, (
+                    f"stream {stream!r} belongs to shard {home} of {shards} (CRC-32 of its id "
+                    f"mod {shards}); this daemon is shard {self.settings.shard_index}: send it "
+                    "there"
+                )
+        if len(self._streams) >= self.settings.max_streams:
+            return TOO_MANY_STREAMS, (
+                f"the daemon holds {len(self._streams)} streams (max_streams); "
+                "stop idle producers or raise max_streams"
+            )
+        return None
 
     def _open(self, stream: str, block: FrameBlock, now: float) -> _Stream:
-        refusal = self.shard_refusal(stream)
+        refusal = self.refusal(stream)
         if refusal is not None:
-            raise _Reject(WRONG_SHARD, refusal)
-        if len(self._streams) >= self.settings.max_streams:
-            raise _Reject(
-                TOO_MANY_STREAMS,
-                f"the daemon holds {len(self._streams)} streams (max_streams); "
-                "stop idle producers or raise max_streams",
-            )
+            raise _Reject(*refusal)
         rate = float(block.rate) if block.rate is not None else self.model.input_rate
         columns = self._columns(block) if block.channels is not None else None
         self._check_rate(rate)
@@ -431,7 +439,7 @@ class Pipeline:
         parts = _Parts()
         pending: set[str] = set()
         streams = self._streams
-        for block in blocks:
+        for index, block in enumerate(blocks):
             st = streams.get(block.stream)
             frames = block.frames
             if (
@@ -461,6 +469,7 @@ class Pipeline:
                 if rej.reason == TOO_MANY_STREAMS:
                     stats.refused_streams += 1
                 errors.append(ErrorEvent(block.stream, rej.reason, rej.detail, block.seq))
+                stats.refused.append(index)
                 continue
             parts.add(st.slot, frames.shape[0], frames, st.columns)
             pending.add(block.stream)

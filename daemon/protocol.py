@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import uuid
 import zlib
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final, NoReturn, TypeGuard
@@ -142,10 +143,18 @@ class IngestError(FrameError):
         The message's stream id, when it could be read and was valid.
     seq : int or None
         The message's sequence number, when it could be read and was valid.
+    frames : int
+        Frames the message held, when they could be counted (else 0).
     """
 
     def __init__(
-        self, reason: str, detail: str, *, stream: str | None = None, seq: int | None = None
+        self,
+        reason: str,
+        detail: str,
+        *,
+        stream: str | None = None,
+        seq: int | None = None,
+        frames: int = 0,
     ) -> None:
         if reason not in _REASONS:
             raise ValueError(
@@ -154,6 +163,7 @@ class IngestError(FrameError):
         super().__init__(reason, detail)
         self.stream = stream
         self.seq = seq
+        self.frames = frames
 
     def event(self) -> ErrorEvent:
         """The :class:`ErrorEvent` that reports this rejection on ``error/<stream>/``."""
@@ -388,6 +398,7 @@ def decode_ingest(
             f"message has {k} frames, more than the limit of {max_frames}; split it",
             stream=stream,
             seq=seq,
+            frames=k,
         )
     frames: NDArray[np.float32] = np.ndarray((k, d), _LE_FLOAT32, payload)
     block = FrameBlock(stream, seq, float(t), frames, channels, rate)
@@ -454,7 +465,8 @@ def _declaration(
             bad = next(c for c in channels if not (c and c.isprintable()))
             raise fail(BAD_CHANNELS, f"channel name {_show(bad)} is empty or not printable")
         if len(set(channels)) != len(channels):
-            dupes = sorted({c for c in channels if channels.count(c) > 1})
+            # Counted once each: list.count per name is quadratic in a hostile list.
+            dupes = sorted(c for c, n in Counter(channels).items() if n > 1)
             raise fail(BAD_CHANNELS, f"duplicate channel names {_show(dupes)}")
         channels = tuple(channels)
     if rate is not None:
@@ -479,6 +491,7 @@ def _non_finite(block: FrameBlock) -> IngestError | None:
         f"frame {row_i} value {col_i} is {frames[row_i, col_i]}: every value must be finite",
         stream=block.stream,
         seq=block.seq,
+        frames=int(frames.shape[0]),
     )
 
 

@@ -57,8 +57,8 @@ from motiond.daemon.model import Model, load_model
 from motiond.daemon.notify import notify, reloading_states, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline, PipelineSettings
 from motiond.daemon.protocol import (
+    TOO_MANY_STREAMS,
     UNDECODABLE,
-    WRONG_SHARD,
     WRONG_SIZE,
     FrameBlock,
     IngestError,
@@ -141,7 +141,10 @@ def smoke_test(model: Model, settings: PipelineSettings) -> None:
     scratch = Pipeline(model, replace(settings, shard_index=0, shard_count=1))
     n = math.ceil((scratch.window + scratch.hop) * model.input_rate / model.rate) + 16
     zeros = np.zeros((n, len(model.channels)), dtype=np.float32)
-    preds, errors, _ = scratch.process([FrameBlock("smoke-test", 0, 0.0, zeros)])
+    try:
+        preds, errors, _ = scratch.process([FrameBlock("smoke-test", 0, 0.0, zeros)])
+    except MotiondError as err:  # e.g. a graph that gives NaN latents
+        raise BundleError(f"the smoke test failed: {type(err).__name__}: {err}") from err
     if errors:
         raise BundleError(f"the smoke test was rejected: {errors[0].reason}: {errors[0].detail}")
     if not preds:
@@ -257,6 +260,8 @@ class _Batch:
     # blocks that declare channels or rate, and streams whose width they may change
     declaring: list[FrameBlock] = field(default_factory=list)
     unsettled: set[str] = field(default_factory=set)
+    # streams whose blocks got the declarations carried over a reload
+    carried: set[str] = field(default_factory=set)
     # decode_ingest's width callback, bound to this batch (made once, not per message)
     width: Callable[[str], int] | None = None
 
@@ -319,6 +324,8 @@ class Server:
         self._pub: zmq.Socket[bytes] | None = None
         self._ingest: list[zmq.Socket[bytes]] = []
         self._poller = zmq.Poller()
+        # The ingest sockets alone: the drain must not wake for handshake events.
+        self._ingest_poller = zmq.Poller()
         self._auth: Any = None
         self._monitor: HandshakeMonitor | None = None
         self._declared: dict[str, _Declaration] = {}
@@ -409,6 +416,7 @@ class Server:
             self._ingest.append(sub)
         for sock in self._ingest:
             self._poller.register(sock, zmq.POLLIN)
+            self._ingest_poller.register(sock, zmq.POLLIN)
         if self._monitor is not None:
             for monitor in self._monitor.sockets:
                 self._poller.register(monitor, zmq.POLLIN)
@@ -575,7 +583,7 @@ class Server:
                 return batch
             # (A gap or a new rate inside one batch is the pipeline's to split.)
             if self._carry:
-                block = self._redeclare(block)
+                block = self._redeclare(block, batch)
             batch.messages += 1
             if block.channels is not None or block.rate is not None:
                 self._declares(block, batch)
@@ -586,18 +594,19 @@ class Server:
         raise AssertionError("decode needed two flushes")  # pragma: no cover
 
     def _foreign(self, err: IngestError) -> IngestError:
-        """``err``, or ``wrong_shard`` when it is the size error of another shard's stream.
+        """``err``, or why its stream cannot open when it is the size error of such a stream.
 
-        A stream's first message declares its channels; refused as another shard's, it
-        leaves nothing declared, and its next messages would read as ``wrong_size``.
+        A stream's first message declares its channels; refused (another shard's, or
+        beyond ``max_streams``), it leaves nothing declared, and its next messages would
+        read as ``wrong_size``: the reason to report is the refusal's.
         """
         assert self.pipeline is not None
         if err.reason != WRONG_SIZE or err.stream is None:
             return err
-        refusal = self.pipeline.shard_refusal(err.stream)
+        refusal = self.pipeline.refusal(err.stream)
         if refusal is None:
             return err
-        return IngestError(WRONG_SHARD, refusal, stream=err.stream, seq=err.seq)
+        return IngestError(refusal[0], refusal[1], stream=err.stream, seq=err.seq)
 
     def _width(self, batch: _Batch, stream: str) -> int:
         """Values per frame of ``stream``'s messages that declare no channels.
@@ -614,11 +623,16 @@ class Server:
         assert self.pipeline is not None
         return self.pipeline.width(stream)
 
-    def _redeclare(self, block: FrameBlock) -> FrameBlock:
-        """A stream's first message since a reload: what it declared before, added."""
-        if block.stream not in self._carry:
+    def _redeclare(self, block: FrameBlock, batch: _Batch) -> FrameBlock:
+        """A stream's message since a reload: what it declared before, added.
+
+        The declaration is carried until the new pipeline holds the stream
+        (:meth:`_process`): a first message it refuses must not lose it.
+        """
+        old = self._carry.get(block.stream)
+        if old is None:
             return block
-        old = self._carry.pop(block.stream)
+        batch.carried.add(block.stream)
         return replace(
             block,
             channels=block.channels if block.channels is not None else old.channels,
@@ -641,31 +655,42 @@ class Server:
         if not batch:
             return
         metrics = self.metrics
-        metrics.received(batch.messages, batch.decoded_frames)
         for _ in range(batch.internal_errors):
             metrics.internal_error("message")
+        accepted = 0  # frames of the messages the pipeline took
         try:
             for err in batch.rejected:
-                metrics.rejected(err.reason)
+                metrics.rejected(err.reason, 1, err.frames)
+                if err.reason == TOO_MANY_STREAMS:  # relabelled by _foreign
+                    metrics.refused_stream()
                 self._publish(encode_error(err.event(), session=self.session), "error")
                 if log.isEnabledFor(logging.DEBUG):
                     log.debug("rejected a message of stream %s: %s", err.stream, err)
             blocks, non_finite = reject_non_finite(batch.blocks)
             for err in non_finite:
-                metrics.rejected(err.reason)
+                metrics.rejected(err.reason, 1, err.frames)
                 self._publish(encode_error(err.event(), session=self.session), "error")
             if blocks:
                 assert self.pipeline is not None
                 preds, errors, stats = self.pipeline.process(blocks, now=self.clock())
+                accepted = stats.frames
                 self._publish_results(preds, errors, stats, batch)
                 if batch.declaring:
-                    self._remember(batch.declaring, errors + [e.event() for e in non_finite])
+                    kept = {id(b) for b in blocks}
+                    refused = {id(b) for b in batch.declaring if id(b) not in kept}
+                    refused.update(id(blocks[i]) for i in stats.refused)
+                    self._remember(batch.declaring, refused)
+                if batch.carried:
+                    held = set(self.pipeline.stream_ids())
+                    for stream in batch.carried & held:
+                        self._carry.pop(stream, None)
         except Exception:
             metrics.internal_error("batch")
             self._log_exception(
                 "batch",
                 f"unexpected error processing a batch of {batch.messages} messages; dropped",
             )
+        metrics.received(batch.messages, accepted)
 
     def _publish_results(
         self,
@@ -701,13 +726,16 @@ class Server:
             metrics.observe_inference(seconds, frames)
         metrics.set_active_streams(self.pipeline.n_streams)
 
-    def _remember(self, declaring: list[FrameBlock], errors: list[ErrorEvent]) -> None:
-        """Keep the declarations the pipeline accepted (re-sent to a reloaded model)."""
+    def _remember(self, declaring: list[FrameBlock], refused: set[int]) -> None:
+        """Keep the declarations the pipeline accepted (re-sent to a reloaded model).
+
+        ``refused`` holds the ``id`` of each declaring block that was rejected: a
+        rejected copy of an accepted message has the same stream and seq.
+        """
         assert self.pipeline is not None
-        refused = {(e.stream, e.seq) for e in errors}
         held: set[str] | None = None
         for block in declaring:
-            if (block.stream, block.seq) in refused:
+            if id(block) in refused:
                 continue
             old = self._declared.get(block.stream)
             new = _Declaration(
@@ -863,7 +891,7 @@ class Server:
                 self.health.beat()
             got = self._pump()
             drained += got
-            if not got and not self._poller.poll(10):
+            if not got and not self._ingest_poller.poll(10):
                 break
         if drained:
             log.info("classified %d messages received before stopping", drained)

@@ -31,7 +31,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -141,16 +141,20 @@ def write_bundle(
 
 @dataclass(frozen=True)
 class Bundle:
-    """A verified bundle on disk.
+    """A verified bundle: the bytes that were checked, not the files as they are now.
 
     Attributes
     ----------
-    root : the bundle directory
+    root : the bundle directory, symlinks resolved
     manifest : the parsed ``manifest.json``
+    sha256 : hex sha256 of the ``manifest.json`` bytes parsed (the bundle's identity)
+    contents : name -> bytes of every listed file, as verified
     """
 
     root: Path
     manifest: Mapping[str, Any]
+    sha256: str
+    contents: Mapping[str, bytes] = field(repr=False)
 
     @property
     def files(self) -> tuple[str, ...]:
@@ -164,8 +168,9 @@ class Bundle:
         return self.root / name
 
     def read_bytes(self, name: str) -> bytes:
-        """Contents of one listed file."""
-        return self.path(name).read_bytes()
+        """Contents of one listed file, as verified (a file replaced since is not read)."""
+        self.path(name)
+        return self.contents[name]
 
 
 def read_bundle(path: str | Path) -> Bundle:
@@ -177,13 +182,20 @@ def read_bundle(path: str | Path) -> Bundle:
         Naming the check that failed: missing or unreadable manifest, another
         format, an unsupported version, a missing file, a hash mismatch, or
         a file name outside the bundle.
+
+    Notes
+    -----
+    Each file is read once, and the bytes hashed are the bytes kept: a
+    deployment that switches a ``current`` symlink while a daemon reloads
+    gives one bundle or the other (the path is resolved first), never a mix.
     """
-    root = Path(path)
+    root = Path(path).resolve()
     manifest_path = root / MANIFEST
     if not manifest_path.is_file():
-        raise BundleError(f"{root} is not a motiond bundle: it has no {MANIFEST}")
+        raise BundleError(f"{Path(path)} is not a motiond bundle: it has no {MANIFEST}")
     try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        manifest_bytes = manifest_path.read_bytes()
+        manifest = json.loads(manifest_bytes.decode("utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{manifest_path}: cannot read the manifest: {exc}") from exc
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
@@ -198,19 +210,21 @@ def read_bundle(path: str | Path) -> Bundle:
     files = manifest.get("files")
     if not isinstance(files, dict):
         raise BundleError(f"{manifest_path}: 'files' must map file names to their sha256")
+    contents: dict[str, bytes] = {}
     for name, entry in files.items():
         _check_name(name)
         file_path = root / name
         if not file_path.is_file():
             raise BundleError(f"{root}: file {name!r} listed in the manifest is missing")
         digest = entry.get("sha256") if isinstance(entry, dict) else None
-        actual = sha256_bytes(file_path.read_bytes())
+        data = contents[name] = file_path.read_bytes()
+        actual = sha256_bytes(data)
         if digest != actual:
             raise BundleError(
                 f"{root}: {name!r} has sha256 {actual[:16]}..., the manifest says "
                 f"{str(digest)[:16]}...: the file was changed or damaged; retrain or restore it"
             )
-    return Bundle(root=root, manifest=manifest)
+    return Bundle(root, manifest, sha256_bytes(manifest_bytes), contents)
 
 
 def arrays_to_npz(arrays: Mapping[str, NDArray[Any]]) -> bytes:

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from motiond.daemon.events import Prediction
 from motiond.daemon.model import Model, load_model
 from motiond.daemon.pipeline import Pipeline, PipelineSettings, _Stream
 from motiond.daemon.protocol import (
@@ -371,3 +372,115 @@ def test_input_far_from_every_class_is_unknown(model: Model) -> None:
         off = Pipeline(model, PipelineSettings(rejection=False))
         kept = off.process([FrameBlock(name, 0, 0.0, frames, None, None)])[0]
         assert "unknown" not in {p.label for p in kept}
+
+
+def _blocks(
+    stream: str,
+    frames: np.ndarray,
+    k: int,
+    seq0: int = 0,
+    t0: float = 0.0,
+    rate: float | None = None,
+) -> list[FrameBlock]:
+    """K-frame blocks of ``frames`` from ``seq0``; the first declares ``rate``."""
+    return [
+        FrameBlock(
+            stream, seq0 + j, t0 + i / 120, frames[i : i + k], None, rate if j == 0 else None
+        )
+        for j, i in enumerate(range(0, len(frames), k))
+    ]
+
+
+def _run(pipe: Pipeline, blocks: list[FrameBlock]) -> list[Prediction]:
+    """One process call per block, none rejected; the predictions."""
+    out: list[Prediction] = []
+    for block in blocks:
+        preds, errors, _ = pipe.process([block])
+        assert errors == []
+        out += preds
+    return out
+
+
+def test_a_stream_that_keeps_sending_is_not_evicted(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    # Its next message, nothing declared: the common path must keep it alive too.
+    walk = _model_frames(model, motions["walk"])
+    clock = [0.0]
+    pipe = Pipeline(model, PipelineSettings(stream_ttl=5.0), clock=lambda: clock[0])
+    for seq, t in enumerate((0.0, 4.0, 8.0, 12.0)):
+        clock[0] = t
+        pipe.process([FrameBlock("a", seq, t, walk[seq : seq + 1], None, None)])
+    clock[0] = 16.9
+    assert pipe.evict_idle() == []
+    clock[0] = 17.1
+    assert pipe.evict_idle() == ["a"]
+
+
+def test_a_reused_slot_starts_clean(model: Model, motions: dict[str, Motion]) -> None:
+    pipe = Pipeline(model, UNSMOOTHED)
+    _run(pipe, _blocks("old", _model_frames(model, motions["walk"])[:90], 30))
+    pipe.close("old")
+    sit = _model_frames(model, motions["sit"])
+    got = _run(pipe, _blocks("new", sit, 10))  # in the slot "old" left
+    want = _run(Pipeline(model, UNSMOOTHED), _blocks("new", sit, 10))
+    assert len(want) > 3
+    assert [(p.frames, p.label, p.distance) for p in got] == [
+        (p.frames, p.label, p.distance) for p in want
+    ]
+
+
+def test_a_new_rate_restarts_the_stream_at_that_rate(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    golf = _model_frames(model, motions["golf"])
+    at_60 = golf[::2]  # the same motion, taken as 60 Hz
+    pipe = Pipeline(model, UNSMOOTHED)
+    _run(pipe, _blocks("s", golf[:200], 20, rate=120.0))
+    got = _run(pipe, _blocks("s", at_60, 10, seq0=10, t0=5.0, rate=60.0))
+    want = _run(Pipeline(model, UNSMOOTHED), _blocks("s", at_60, 10, t0=5.0, rate=60.0))
+    assert len(want) > 3
+    assert [(p.frames, p.label, p.time_start) for p in got] == [
+        (p.frames, p.label, p.time_start) for p in want
+    ]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-6)
+
+
+def test_top_k_lists_the_nearest_classes(model: Model, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    for k in (1, 2):
+        preds = _run(Pipeline(model, PipelineSettings(top_k=k)), _blocks("w", walk, 40))
+        assert preds
+        for p in preds:
+            assert len(p.top) == k
+            assert p.top[0] == (p.raw_label, pytest.approx(p.distance))
+            distances = [d for _, d in p.top]
+            assert distances == sorted(distances)
+            assert len({c for c, _ in p.top}) == k
+
+
+def test_inference_in_chunks_of_batch_max_frames_changes_nothing(
+    model: Model, motions: dict[str, Motion]
+) -> None:
+    block = [FrameBlock("w", 0, 0.0, _model_frames(model, motions["walk"])[:600], None, None)]
+    want, _, _ = Pipeline(model, UNSMOOTHED).process(block)
+    got, _, stats = Pipeline(model, PipelineSettings(smoothing=1, batch_max_frames=7)).process(
+        block
+    )
+    assert max(stats.inference_frames) <= 7 < sum(stats.inference_frames)
+    assert len(want) > 3
+    assert [(p.frames, p.label) for p in got] == [(p.frames, p.label) for p in want]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-6)
+
+
+def test_a_gap_also_forgets_the_smoothing_history(model: Model, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    sit = _model_frames(model, motions["sit"])
+    smoothed = PipelineSettings(smoothing=5)
+    pipe = Pipeline(model, smoothed)
+    before = _run(pipe, _blocks("x", walk, 30))
+    after = _run(pipe, _blocks("x", sit, 30, seq0=1000, t0=100.0))  # a gap in seq
+    fresh = _run(Pipeline(model, smoothed), _blocks("x", sit, 30, t0=100.0))
+    assert [p.label for p in after] == [p.label for p in fresh]
+    # The history the gap dropped would have outvoted the first sit windows.
+    assert before[-1].label != fresh[0].label

@@ -483,21 +483,37 @@ def test_status_round_trip() -> None:
         p.encode_status("ready", session="a", model={"name": "x"})
 
 
+_ERROR_S1 = p.encode_error(ErrorEvent("s1", "bad_type", "x", 3), session="a")[1]
+
+
 @pytest.mark.parametrize(
-    "parts",
+    ("parts", "reason"),
     [
-        [b"motion/s1/"],
-        [b"motion/s1/", b"\xc1"],
-        [b"motion/s2/", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
-        [b"motion/s1", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
-        [b"other/s1/", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
-        [b"motion/s1/", pack({"v": 2, "stream": "s1"})],
-        [b"status/", pack([1])],
+        ([b"motion/s1/"], "undecodable"),
+        ([b"motion/s1/", b"\xc1"], "undecodable"),
+        (
+            [b"motion/s2/", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
+            "bad_type",
+        ),
+        (
+            [b"motion/s1", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
+            "bad_type",
+        ),
+        (
+            [b"other/s1/", p.encode_prediction(prediction(), session="a", model=MODEL)[1]],
+            "bad_type",
+        ),
+        ([b"motion/s1/", pack({"v": 2, "stream": "s1"})], "unsupported_version"),
+        ([b"status/", pack([1])], "undecodable"),
+        ([b"error/s2/", _ERROR_S1], "bad_type"),
+        ([b"error//", _ERROR_S1], "bad_type"),
     ],
 )
-def test_decode_published_rejects_mismatches(parts: list[bytes]) -> None:
-    with pytest.raises(p.IngestError):
+def test_decode_published_rejects_mismatches(parts: list[bytes], reason: str) -> None:
+    with pytest.raises(p.IngestError) as err:
         p.decode_published(parts)
+    assert err.value.reason == reason
+    assert p.decode_published([b"error/s1/", _ERROR_S1])[1]["stream"] == "s1"
 
 
 def test_session_ids_differ() -> None:

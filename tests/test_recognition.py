@@ -179,7 +179,20 @@ def test_log_features_are_scale_free_except_m0_and_centroid() -> None:
 def test_a_still_window_has_finite_features() -> None:
     spec = FeatureSpec(10, 5)
     f = window_features(spec, window_sums(np.ones((10, 1, 3)), 10, 5))
-    assert np.isfinite(f).all()
+    # Length and moments 0: each log block sits at the floor, 1e-12, with its own factor.
+    floor = np.log(1e-12)
+    np.testing.assert_allclose(f, [[floor, floor, floor / 2, floor / 3, 1.0, 1.0, 1.0]])
+
+
+def test_raw_features_are_the_papers_invariants_and_the_centroid() -> None:
+    rng = np.random.default_rng(1)
+    x = _walk(rng, 60, 1)
+    f = window_features(FeatureSpec(20, 10, scale="raw"), window_sums(x, 20, 10))
+    assert f.shape == (5, 7)
+    for j in range(5):
+        win = x[10 * j : 10 * j + 20, 0]
+        np.testing.assert_allclose(f[j, :4], curve_invariants(win), rtol=1e-9)
+        np.testing.assert_allclose(f[j, 4:], win.mean(axis=0), rtol=1e-9, atol=1e-12)
 
 
 def test_feature_spec_checks_and_round_trip() -> None:
@@ -242,6 +255,26 @@ def test_matcher_rejects_far_windows_and_keeps_near_ones() -> None:
     # Thresholds come from other trials of the class: positive, and about the cluster's size.
     assert np.all(m.thresholds_ > 0)
     assert np.all(m.thresholds_ < 3.0)
+
+
+def test_thresholds_come_from_the_nearest_prototype_of_another_trial() -> None:
+    # Class a: trials a0 and a1 of two prototypes each; class b: two trials of one
+    # prototype. "max" scaling divides the columns by 10 and 1.
+    x = np.array([[0.0, 0.0], [0.0, 0.1], [3.0, 0.0], [2.0, 0.1], [10.0, 0.0], [10.0, 1.0]])
+    labels = ["a", "a", "a", "a", "b", "b"]
+    groups = ["a0", "a0", "a1", "a1", "b0", "b1"]
+    m = PrototypeMatcher(normalization="max", rejection_k=2.0).fit(x, labels, groups)
+    np.testing.assert_array_equal(m.center_, [0.0, 0.0])
+    np.testing.assert_array_equal(m.scale_, [10.0, 1.0])
+    # Scaled: a0 = (0, 0), (0, 0.1); a1 = (0.3, 0), (0.2, 0.1). Each prototype's
+    # nearest one of the OTHER trial (its own trial's would be 0.1 away):
+    near_a = np.array([np.hypot(0.2, 0.1), 0.2, 0.3, 0.2])
+    np.testing.assert_allclose(m.calibration_[0], [near_a.mean(), near_a.std()])
+    np.testing.assert_allclose(m.calibration_[1], [1.0, 0.0])
+    np.testing.assert_allclose(m.thresholds_, [near_a.mean() + 2.0 * near_a.std(), 1.0])
+    z = PrototypeMatcher(normalization="zscore").fit(x, labels, groups)
+    np.testing.assert_allclose(z.center_, x.mean(axis=0))
+    np.testing.assert_allclose(z.scale_, x.std(axis=0))
 
 
 def test_matcher_round_trips_through_arrays() -> None:

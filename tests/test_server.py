@@ -99,6 +99,15 @@ def metric(server: Server, name: str, /, **labels: str) -> float:
     return 0.0 if value is None else value
 
 
+def pusher(ctx: zmq.Context[Any], endpoint: str) -> zmq.Socket[Any]:
+    """A PUSH socket to ``endpoint`` whose sends fail after WAIT instead of blocking forever."""
+    push = ctx.socket(zmq.PUSH)
+    push.linger = 0
+    push.sndtimeo = int(WAIT * 1000)
+    push.connect(endpoint)
+    return push
+
+
 def http_get(port: int, path: str) -> tuple[int, str]:
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=5) as resp:
@@ -304,9 +313,7 @@ def replayed(tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]) -> Iterat
     try:
         with serving(config) as server:
             sub = Subscriber.connect(ctx, str(server.publish_endpoint))
-            push = ctx.socket(zmq.PUSH)
-            push.linger = 0
-            push.connect(server.ingest_endpoints[0])
+            push = pusher(ctx, server.ingest_endpoints[0])
             probes = wait_subscribed(server, push, sub)
             paths = [p for p, _ in tiny_held_out]
             stats, blocks = replay_as_fast_as_taken(paths, server.ingest_endpoints[0], 3, 1, ctx)
@@ -401,9 +408,7 @@ def test_two_shards_share_the_streams(
             subs = [Subscriber.connect(ctx, str(srv.publish_endpoint)) for srv in servers]
             pushes = []
             for srv, sub in zip(servers, subs, strict=True):
-                push = ctx.socket(zmq.PUSH)
-                push.linger = 0
-                push.connect(srv.ingest_endpoints[0])
+                push = pusher(ctx, srv.ingest_endpoints[0])
                 wait_subscribed(srv, push, sub)
                 pushes.append(push)
             endpoints = [srv.ingest_endpoints[0] for srv in servers]
@@ -485,17 +490,13 @@ def test_bad_input_is_rejected_and_changes_no_good_stream(
     )
     with serving(config, context=context) as server:
         sub = Subscriber.connect(context, str(server.publish_endpoint))
-        push = context.socket(zmq.PUSH)
-        push.linger = 0
-        push.connect(server.ingest_endpoints[0])
+        push = pusher(context, server.ingest_endpoints[0])
         wait_subscribed(server, push, sub)
         wait_subscribed(server, producer, sub)
         before = scrape(int(server.http_port or 0))
 
         # A message above max_message_bytes on TCP: libzmq drops it and the peer.
-        big = context.socket(zmq.PUSH)
-        big.linger = 0
-        big.connect(server.ingest_endpoints[0])
+        big = pusher(context, server.ingest_endpoints[0])
         big.send(raw_message(stream="huge", frames=zeros(100)))
         # On the inproc SUB side it reaches Python, which rejects it.
         producer.send(raw_message(stream="huge", frames=zeros(85)))
@@ -661,15 +662,196 @@ def test_a_refused_declaration_is_not_remembered_for_reloads(
         server._close()
 
 
+def accept_all(server: Server, messages: list[bytes]) -> None:
+    """One received batch of ``messages``, as the loop takes them (no socket)."""
+    from motiond.daemon.server import _Batch
+
+    batch = _Batch()
+    for raw in messages:
+        batch = server._accept(raw, time.perf_counter(), batch)
+    server._process(batch)
+
+
+def reload_now(server: Server) -> None:
+    """The reload the loop runs in a thread, run here: load, smoke-test, swap."""
+    server._reload_work()
+    server._finish_reload()
+
+
+def with_nan(stream: str, seq: int, frames: np.ndarray) -> bytes:
+    """An ingest message whose frames hold a NaN (encode_ingest refuses to make one)."""
+    bad = frames.copy()
+    bad[-1, 3] = np.nan
+    return msgpack.packb({"v": 1, "stream": stream, "seq": seq, "t": 0.0, "frames": bad.tobytes()})
+
+
+@contextmanager
+def started(bundle: Path, **overrides: Any) -> Iterator[Server]:
+    """A started server that the test drives itself (no loop thread)."""
+    server = Server(make_config(bundle, http_bind="", **overrides))
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+        server._close()
+
+
+def test_frame_counters_count_the_frames_of_accepted_and_refused_messages(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    declare = {"channels": list(golf.channels), "rate": 120.0}
+    with started(tiny_bundle, max_frames_per_message=8) as server:
+        accept_all(
+            server,
+            [
+                encode_ingest("g", 0, 0.0, full[:5], **declare),
+                with_nan("g", 1, full[5:12]),  # 7 frames
+                encode_ingest("g", 0, 0.0, full[:4]),  # seq 0 again: 4 frames
+                encode_ingest("g", 2, 0.1, full[12:21]),  # 9 frames > 8
+                encode_ingest("g", 3, 0.2, full[21:24]),
+            ],
+        )
+        assert metric(server, "motiond_messages_received_total") == 5
+        assert metric(server, "motiond_frames_received_total") == 5 + 3
+        for reason, frames in (("non_finite", 7), ("out_of_order", 4), ("too_many_frames", 9)):
+            assert metric(server, "motiond_messages_rejected_total", reason=reason) == 1
+            assert metric(server, "motiond_frames_rejected_total", reason=reason) == frames
+
+
+def test_a_refused_first_message_after_a_reload_keeps_the_declaration(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    with started(tiny_bundle) as server:
+        first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
+        accept_all(server, [first])
+        reload_now(server)
+        # The stream's first message to the new model is refused, then it goes on sending
+        # its 62 declared values per frame, as it would after any hiccup.
+        accept_all(server, [with_nan("s", 1, full[1:2])])
+        accept_all(server, [encode_ingest("s", i, i / 120, full[i : i + 1]) for i in range(2, 6)])
+        assert metric(server, "motiond_messages_rejected_total", reason="non_finite") == 1
+        assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 0
+        assert server.pipeline is not None
+        assert server.pipeline.width("s") == 62
+        assert not server._carry  # held again: nothing more to carry
+
+
+def test_a_rejected_copy_does_not_hide_the_accepted_declaration(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    with started(tiny_bundle) as server:
+        first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
+        accept_all(server, [first, first])  # a retransmission: the copy is out_of_order
+        assert metric(server, "motiond_messages_rejected_total", reason="out_of_order") == 1
+        assert server._declared["s"].channels == tuple(golf.channels)
+        reload_now(server)
+        accept_all(server, [encode_ingest("s", 1, 1 / 120, full[1:2])])
+        assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 0
+        assert server.pipeline is not None
+        assert server.pipeline.width("s") == 62
+
+
+def test_every_message_of_a_stream_beyond_max_streams_is_too_many_streams(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    model_cols = [golf.channels.index(c) for c in load_model(tiny_bundle).channels]
+    with started(tiny_bundle, max_streams=1) as server:
+        accept_all(server, [encode_ingest("held", 0, 0.0, full[:1, model_cols])])
+        # 62 declared values: once refused, its undeclared 62-value frames fit no width.
+        late = [encode_ingest("late", 0, 0.0, full[:1], channels=list(golf.channels))]
+        late += [encode_ingest("late", i, i / 120, full[i : i + 1]) for i in range(1, 4)]
+        for raw in late:
+            accept_all(server, [raw])
+        assert metric(server, "motiond_messages_rejected_total", reason="too_many_streams") == 4
+        assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 0
+        assert metric(server, "motiond_streams_refused_total") == 4
+        assert server.pipeline is not None
+        assert server.pipeline.stream_ids() == ["held"]
+
+
+def test_stop_classifies_what_was_already_received(
+    tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
+) -> None:
+    blocks = blocks_of(motions["walk"], "d", 256)  # the first alone completes windows
+    config = make_config(tiny_bundle, http_bind="", drain_seconds=5.0)
+    server = Server(config, context=context)
+    server.start()
+    try:
+        push = pusher(context, server.ingest_endpoints[0])
+        for block in blocks:
+            push.send(encode(block))
+        wait_for(lambda: bool(server._ingest_poller.poll(10)), what="messages queued")
+        server.stop()
+        server.run()  # stopped: the loop exits at once, and only the drain receives
+        # What was queued when the drain unbound (at least the first message) is
+        # classified as a whole, as the socket-free pipeline classifies it.
+        n = int(metric(server, "motiond_messages_received_total"))
+        assert n >= 1
+        want = offline(tiny_bundle, config, blocks[:n])["d"]
+        assert len(want) > 0
+        assert metric(server, "motiond_windows_classified_total") == len(want)
+    finally:
+        server._close()
+
+
+def test_the_running_daemon_evicts_idle_streams(
+    tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
+) -> None:
+    with serving(make_config(tiny_bundle, stream_ttl_seconds=0.3), context=context) as server:
+        push = pusher(context, server.ingest_endpoints[0])
+        for block in blocks_of(motions["walk"], "idle", 8)[:3]:
+            push.send(encode(block))
+        wait_for(lambda: metric(server, "motiond_stream_evictions_total", reason="ttl") == 1)
+        assert server.pipeline is not None
+        assert server.pipeline.stream_ids() == []
+        assert metric(server, "motiond_active_streams") == 0
+        assert "idle" not in server._declared
+
+
+def test_the_smoke_test_refuses_a_bundle_that_cannot_classify(
+    tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from motiond.daemon.model import Model
+    from motiond.daemon.pipeline import PipelineSettings
+    from motiond.daemon.server import smoke_test
+    from motiond.errors import BundleError
+
+    model = load_model(tiny_bundle)
+    settings = PipelineSettings(shard_count=2, shard_index=1)
+    smoke_test(model, settings)  # a good bundle passes, on any shard
+
+    def nan(self: Model, features: Any) -> np.ndarray:
+        return np.full((len(features), len(self.spaces), self.n_latent), np.nan)
+
+    monkeypatch.setattr(Model, "project", nan)
+    with pytest.raises(BundleError, match="smoke test failed: SpecError: latents contain NaN"):
+        smoke_test(model, settings)
+    monkeypatch.undo()
+
+    def nothing(self: Pipeline, blocks: Any, now: Any = None) -> Any:
+        return [], [], BatchStats()
+
+    monkeypatch.setattr(Pipeline, "process", nothing)
+    with pytest.raises(BundleError, match="no prediction"):
+        smoke_test(model, settings)
+
+
 def test_an_exception_in_a_batch_is_counted_and_survived(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
     config = make_config(tiny_bundle)
     with serving(config, context=context) as server:
         sub = Subscriber.connect(context, str(server.publish_endpoint))
-        push = context.socket(zmq.PUSH)
-        push.linger = 0
-        push.connect(server.ingest_endpoints[0])
+        push = pusher(context, server.ingest_endpoints[0])
         wait_subscribed(server, push, sub)
         pipeline = server.pipeline
         assert pipeline is not None
@@ -715,6 +897,7 @@ def test_curve_admits_allowed_keys_only(
     def push_for(keys: CurveClient | None, endpoint: str) -> zmq.Socket[Any]:
         sock = context.socket(zmq.PUSH)
         sock.linger = 0
+        sock.sndtimeo = int(WAIT * 1000)
         if keys is not None:
             apply_client(sock, keys.server_public, keys.client_public, keys.client_secret)
         sock.connect(endpoint)
