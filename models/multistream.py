@@ -12,13 +12,15 @@ State lives in struct-of-arrays indexed by slot:
 - steps 2-3 (root features, unwrapping) carry the previous frame's
   horizontal position, heading and angles, and the unwrap offsets;
 - step 4 (resampling) keeps each slot's last ``R`` feature frames in a ring
-  ``(capacity, R, F)``, input frame ``j`` at ``j % R``, plus the number of
-  inputs seen and the next output frame number. Outputs are computed with the
-  very weights (:func:`~motiond.models.resample.output_weights`) and the very
+  row ``(R, F)``, input frame ``j`` at ``j % R``, plus the number of inputs
+  seen and the next output frame number. Outputs are computed with the very
+  weights (:func:`~motiond.models.resample.output_weights`) and the very
   ``einsum`` of :class:`~motiond.models.resample.StreamResampler`.
 
 Streams may have different input rates: slots are grouped by rate, and the
-resampling step loops over the (few) groups present in a batch. A slot may
+resampling step loops over the (few) groups present in a batch. Each group
+has a ring of its own, ``R`` sized for its rate: a fast stream's long history
+costs its own rows, not every slot's. A group ends with its last slot. A slot may
 appear several times in a batch; steps 2-3 handle that with segmented shifts
 and sums over the slot-sorted batch, and step 4 loops over sub-rounds only when
 a slot brings more frames than its ring has room for.
@@ -151,6 +153,31 @@ def heading_and_tilt(
     np.arctan2(e * r_ik, np.hypot(r_ii, r_ij), out=tilt[:, 0])
     np.arctan2(-e * r_ij, r_ii, out=tilt[:, 1])
     return heading, np.rad2deg(tilt, out=tilt)
+
+
+class _Ring:
+    """The resampling history of one rate group's slots.
+
+    Row ``r`` holds its slot's last R feature frames, input frame ``j`` at
+    ``j % R``; R is a power of two of at least ``2 * half + _MIN_ROUND``, so a
+    round of up to ``room`` frames per slot never overwrites a tap it reads.
+    """
+
+    def __init__(self, half: int, width: int) -> None:
+        self.size = 1 << (2 * half + _MIN_ROUND - 1).bit_length()
+        self.room = self.size - 2 * half
+        self.data: FloatArray = np.zeros((0, self.size, width))
+        self.free: list[int] = []
+
+    def take(self) -> int:
+        """A free row (doubling the rows when none is left)."""
+        if not self.free:
+            old = self.data.shape[0]
+            data = np.zeros((max(16, 2 * old), *self.data.shape[1:]))
+            data[:old] = self.data
+            self.data = data
+            self.free = list(range(data.shape[0] - 1, old - 1, -1))
+        return self.free.pop()
 
 
 class _RateGroup:
@@ -299,11 +326,13 @@ class MultiStreamPreprocessor:
         self._prev_heading = np.zeros(cap)
         self._prev_angles = np.zeros((cap, n_angles))
         self._offsets = np.zeros((cap, n_angles))
-        self._ring_size = 1  # R, a power of two; grown when a rate needs longer history
-        self._max_half = 0
-        self._ring = np.zeros((cap, self._ring_size, self._width))
-        self._groups: list[_RateGroup] = []
+        self._row = np.full(cap, -1, dtype=np.int64)  # a slot's row in its group's ring
+        # Rate groups by index (None: ended, the index free); rings None for identity.
+        self._groups: list[_RateGroup | None] = []
+        self._rings: list[_Ring | None] = []
+        self._members: list[int] = []
         self._group_of_rate: dict[float, int] = {}
+        self._room: int | None = None  # the smallest ring's room; None: no ring
         self._gather = np.empty((0, self._width))  # reused by _emit
 
     # ------------------------------------------------------------------ slots
@@ -345,21 +374,46 @@ class MultiStreamPreprocessor:
         rate = float(frame_rate)
         group = self._group_of_rate.get(rate)
         if group is None:
-            new = _RateGroup(rate, self.spec.rate_)  # checks the rate
-            group = len(self._groups)
-            self._groups.append(new)
-            self._group_of_rate[rate] = group
-            if new.half > self._max_half:
-                self._max_half = new.half
-                self._grow_ring()
+            group = self._new_group(_RateGroup(rate, self.spec.rate_))  # checks the rate
         if slot >= self._capacity:
             capacity = self._capacity
             while capacity <= slot:
                 capacity *= 2
             self._grow(capacity)
+        ring = self._rings[group]
+        self._row[slot] = ring.take() if ring is not None else -1
+        self._members[group] += 1
         self._group[slot] = group
         self._rate[slot] = rate
         self.reset(slot)
+
+    def _new_group(self, new: _RateGroup) -> int:
+        ring = None if new.identity else _Ring(new.half, self._width)
+        if None in self._groups:
+            group = self._groups.index(None)
+            self._groups[group], self._rings[group] = new, ring
+        else:
+            group = len(self._groups)
+            self._groups.append(new)
+            self._rings.append(ring)
+            self._members.append(0)
+        self._group_of_rate[new.rate_in] = group
+        self._set_room()
+        return group
+
+    def _set_room(self) -> None:
+        self._room = min((r.room for r in self._rings if r is not None), default=None)
+
+    @property
+    def n_rate_groups(self) -> int:
+        """Distinct input rates of the open slots."""
+        return len(self._group_of_rate)
+
+    def _group_of(self, slot: int) -> tuple[_RateGroup, _Ring | None]:
+        g = int(self._group[slot])
+        group = self._groups[g]
+        assert group is not None  # an open slot's group is live
+        return group, self._rings[g]
 
     def reset(self, slot: int) -> None:
         """Forget the history of ``slot`` (a gap), like ``PreprocessStream.reset``."""
@@ -369,14 +423,29 @@ class MultiStreamPreprocessor:
         self._offsets[slot] = 0.0
 
     def close(self, slot: int) -> None:
-        """End the stream in ``slot`` without flushing; the slot may be opened again."""
+        """End the stream in ``slot`` without flushing; the slot may be opened again.
+
+        The last slot of a rate ends its group: the ring and weight table go.
+        """
         slot = self._check_open(slot)
         self.reset(slot)
+        g = int(self._group[slot])
+        ring = self._rings[g]
+        if ring is not None:
+            ring.free.append(int(self._row[slot]))
+        self._row[slot] = -1
         self._group[slot] = -1
+        self._members[g] -= 1
+        if self._members[g] == 0:
+            group = self._groups[g]
+            assert group is not None
+            del self._group_of_rate[group.rate_in]
+            self._groups[g] = self._rings[g] = None
+            self._set_room()
 
     def latency_frames(self, slot: int) -> int:
         """Input frames a feature frame of ``slot`` waits for, as ``PreprocessStream``'s."""
-        return self._groups[int(self._group[self._check_open(slot)])].half
+        return self._group_of(self._check_open(slot))[0].half
 
     def _grow(self, capacity: int) -> None:
         """Enlarge every per-slot array to ``capacity`` slots."""
@@ -394,24 +463,8 @@ class MultiStreamPreprocessor:
         self._prev_heading = grown(self._prev_heading).astype(np.float64, copy=False)
         self._prev_angles = grown(self._prev_angles).astype(np.float64, copy=False)
         self._offsets = grown(self._offsets).astype(np.float64, copy=False)
-        self._ring = grown(self._ring).astype(np.float64, copy=False)
+        self._row = grown(self._row, -1).astype(np.int64, copy=False)
         self._capacity = capacity
-
-    def _grow_ring(self) -> None:
-        """Make the ring hold ``2 * max_half + _MIN_ROUND`` frames or more, keeping contents."""
-        old = self._ring_size
-        need = 2 * self._max_half + _MIN_ROUND
-        if old >= need:
-            return
-        size = 1 << (need - 1).bit_length()
-        ring = np.zeros((self._capacity, size, self._width))
-        # Move each slot's last `old` frames j from j % old to j % size.
-        j = self._n_in[:, None] - old + np.arange(old)[None, :]
-        slot = np.broadcast_to(np.arange(self._capacity)[:, None], j.shape)
-        valid = j >= 0
-        ring[slot[valid], j[valid] % size] = self._ring[slot[valid], j[valid] % old]
-        self._ring = ring
-        self._ring_size = size
 
     # ------------------------------------------------------------------ streaming
     def update(self, slots: IntArray, frames: FloatArray) -> tuple[IntArray, FloatArray]:
@@ -463,7 +516,7 @@ class MultiStreamPreprocessor:
         features = self._features(s, raw, starts, counts, su)
 
         # Without a resampling rate there is no ring to overflow.
-        n_round = self._ring_size - 2 * self._max_half if self._max_half else s.shape[0]
+        n_round = self._room if self._room is not None else s.shape[0]
         if counts.max() <= n_round:
             out_slots, out_frames = self._resample(s, features, (starts, counts, su))
         else:
@@ -488,12 +541,12 @@ class MultiStreamPreprocessor:
         the slot stays open (``reset`` or ``close`` it next).
         """
         slot = self._check_open(slot)
-        group = self._groups[int(self._group[slot])]
+        group, ring = self._group_of(slot)
         n_in = self._n_in[slot : slot + 1]
-        if group.identity or n_in[0] == 0:
+        if ring is None or n_in[0] == 0:
             return np.empty((0, self._width))
         su = np.array([slot], dtype=np.int64)
-        _, frames = self._emit(group, su, group.n_outputs(n_in), last=n_in - 1)
+        _, frames = self._emit(group, ring, su, group.n_outputs(n_in), last=n_in - 1)
         return self._finish(frames)
 
     def _finish(self, features: FloatArray) -> FloatArray:
@@ -577,26 +630,23 @@ class MultiStreamPreprocessor:
         starts, counts, su = segments
         n_before = self._n_in[su]
         n_after = n_before + counts
-        ring_size = self._ring_size
-        # Frame j of a slot goes to ring position j % R, before any output reads it.
-        if self._max_half:
-            if su.shape[0] == s.shape[0]:
-                frame = n_before
-            else:
-                frame = np.repeat(n_before - starts, counts) + np.arange(s.shape[0])
-            flat = self._ring.reshape(-1, self._width)
-            flat[s * ring_size + (frame & (ring_size - 1))] = features
         self._n_in[su] = n_after
+        # Each row's input frame number j in its slot (ring position j % R).
+        if su.shape[0] == s.shape[0]:
+            frame = n_before
+        else:
+            frame = np.repeat(n_before - starts, counts) + np.arange(s.shape[0])
 
         group_of = self._group[su]
-        if len(self._groups) == 1 or bool(np.all(group_of == group_of[0])):
+        if len(self._group_of_rate) == 1 or bool(np.all(group_of == group_of[0])):
             present = group_of[:1]
         else:
             present = np.unique(group_of)
         slot_parts: list[IntArray] = []
         frame_parts: list[FloatArray] = []
         for g in present.tolist():
-            group = self._groups[g]
+            group, ring = self._groups[g], self._rings[g]
+            assert group is not None
             rows: slice | NDArray[np.bool_]
             if present.shape[0] == 1:
                 rows, sub_su, sub_after = slice(None), su, n_after
@@ -604,13 +654,17 @@ class MultiStreamPreprocessor:
                 mask = group_of == g
                 rows = np.repeat(mask, counts)
                 sub_su, sub_after = su[mask], n_after[mask]
-            if group.identity:
+            if ring is None:  # the spec's own rate
                 slot_parts.append(s[rows])
                 frame_parts.append(features[rows])
                 continue
+            # The group's frames go into its ring before any output reads them.
+            size = ring.size
+            flat = ring.data.reshape(-1, self._width)
+            flat[self._row[s[rows]] * size + (frame[rows] & (size - 1))] = features[rows]
             # Outputs whose last tap has arrived (StreamResampler.update).
             stop = group.n_outputs(sub_after - group.half)
-            out_slots, out_frames = self._emit(group, sub_su, stop, last=None)
+            out_slots, out_frames = self._emit(group, ring, sub_su, stop, last=None)
             slot_parts.append(out_slots)
             frame_parts.append(out_frames)
         if len(slot_parts) == 1:
@@ -618,7 +672,7 @@ class MultiStreamPreprocessor:
         return np.concatenate(slot_parts), np.concatenate(frame_parts)
 
     def _emit(
-        self, group: _RateGroup, su: IntArray, stop: IntArray, last: IntArray | None
+        self, group: _RateGroup, ring: _Ring, su: IntArray, stop: IntArray, last: IntArray | None
     ) -> tuple[IntArray, FloatArray]:
         """Output frames ``next_out[su] .. stop - 1`` of slots ``su`` (one rate group).
 
@@ -639,9 +693,10 @@ class MultiStreamPreprocessor:
             index = np.maximum(index, 0)
         else:
             index = np.clip(index, 0, np.repeat(last, count)[:, None])
-        ring_size, width, k = self._ring_size, self._width, index.shape[1]
-        taps = (out_slots[:, None] * ring_size + (index & (ring_size - 1))).reshape(-1)
-        flat = self._ring.reshape(-1, width)
+        ring_size, width, k = ring.size, self._width, index.shape[1]
+        out_rows = np.repeat(self._row[su], count)
+        taps = (out_rows[:, None] * ring_size + (index & (ring_size - 1))).reshape(-1)
+        flat = ring.data.reshape(-1, width)
         out = np.empty((total, width))
         # Gather the taps a cache-sized block of outputs at a time into one reused buffer:
         # a fresh (N, K, F) gather is ~15 MB per 1000 outputs and costs twice as much.

@@ -208,20 +208,49 @@ def test_a_slot_with_more_frames_than_its_ring_takes_sub_rounds() -> None:
         np.testing.assert_array_equal(ms.flush(slot), ref.flush())
 
 
-def test_opening_a_faster_rate_grows_the_ring_mid_stream() -> None:
+def test_a_faster_rate_opened_mid_stream_has_a_ring_of_its_own() -> None:
     spec = _spec("velocity", True, None)
     x = _inputs(spec, _spinning(200, 30.0, seed=5))
     y = _inputs(spec, _spinning(100, 120.0, seed=6))
     ms = MultiStreamPreprocessor(spec, exact=True)
     ref = PreprocessStream(spec, 30.0, normalize=False)
     ms.open(2, 30.0)
-    small = ms._ring_size
+    slow = ms._rings[ms._group[2]]
+    assert slow is not None
     _, a = ms.update(np.full(77, 2), x[:77])
-    ms.open(0, 120.0)  # needs twice the history: the ring is re-laid out under slot 2
-    assert ms._ring_size > small
+    ms.open(0, 120.0)  # needs more history: its own, longer ring; slot 2's stays as it was
+    fast = ms._rings[ms._group[0]]
+    assert fast is not None
+    assert fast.size > slow.size
+    assert ms._rings[ms._group[2]] is slow
     slots, b = ms.update(np.r_[np.full(123, 2), np.zeros(100, dtype=int)], np.r_[x[77:], y])
     got = np.concatenate([a, b[slots == 2], ms.flush(2)])
     np.testing.assert_array_equal(got, np.concatenate([ref.update(x), ref.flush()]))
+
+
+def test_a_rate_group_ends_with_its_last_slot() -> None:
+    spec = _spec("velocity", True, None)
+    ms = MultiStreamPreprocessor(spec, capacity=64)
+    for slot in range(40):
+        ms.open(slot, 120.0)
+    base = ms._rings[ms._group[0]]
+    assert base is not None
+    rows = base.data.shape[0]
+    # Streams at many odd rates come and go: nothing of them stays.
+    for k, rate in enumerate(np.linspace(97.0, 990.0, 25)):
+        ms.open(40 + k % 3, float(rate))
+        ms.update(np.full(50, 40 + k % 3), np.zeros((50, len(spec.input_channels_))))
+        ms.close(40 + k % 3)
+    assert ms.n_rate_groups == 1
+    assert [r for r in ms._rings if r is not None] == [base]
+    assert base.data.shape[0] == rows  # the 120 Hz rows were never re-laid out
+    # The freed group index and its slots serve a new rate as a fresh group.
+    x = _inputs(spec, _spinning(90, 60.0, seed=2))
+    ms.open(41, 60.0)
+    ref = PreprocessStream(spec, 60.0, normalize=False)
+    _, out = ms.update(np.full(90, 41), x)
+    _check(out, ref.update(x), exact=False)
+    assert ms.n_rate_groups == 2
 
 
 def test_whole_motion_equals_transform() -> None:
