@@ -884,6 +884,14 @@ class Server:
                     self._pull.unbind(endpoint)
                 except zmq.ZMQError as err:
                     log.warning("cannot unbind %s: %s", endpoint, err)
+        if self._sub is not None:
+            # Live PUB producers would otherwise keep the drain busy for all of
+            # drain_seconds; what the SUB socket already queued is still read.
+            for endpoint in self.config.ingest_connect:
+                try:
+                    self._sub.disconnect(endpoint)
+                except zmq.ZMQError as err:
+                    log.warning("cannot disconnect %s: %s", endpoint, err)
         deadline = self.clock() + self.config.drain_seconds
         drained = 0
         while self.clock() < deadline and not self._hurry.is_set():

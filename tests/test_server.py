@@ -803,6 +803,47 @@ def test_stop_classifies_what_was_already_received(
         server._close()
 
 
+def test_stop_leaves_live_pub_producers_and_ends_the_drain(
+    tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
+) -> None:
+    endpoint = f"inproc://producer-{uuid.uuid4().hex}"
+    producer = context.socket(zmq.PUB)
+    producer.linger = 0
+    producer.bind(endpoint)
+    config = make_config(tiny_bundle, ingest_bind="", ingest_connect=[endpoint], drain_seconds=WAIT)
+    server = Server(config, context=context)
+    server.start()
+    try:
+        producer.send(PROBE)  # a PUB producer that never stops sending
+        deadline = time.monotonic() + WAIT
+        while metric(server, "motiond_messages_received_total") == 0:
+            assert time.monotonic() < deadline, "the SUB socket never received"
+            producer.send(PROBE)
+            server._pump()
+        stop = threading.Event()
+
+        def keep_sending() -> None:
+            for block in itertools.cycle(blocks_of(motions["walk"], "live", 8)):
+                if stop.is_set():
+                    return
+                producer.send(encode(block))
+                time.sleep(0.001)
+
+        sender = threading.Thread(target=keep_sending, daemon=True)
+        sender.start()
+        time.sleep(0.1)
+        started_at = time.monotonic()
+        server.stop()
+        server.run()  # the drain: it must end long before drain_seconds
+        took = time.monotonic() - started_at
+        stop.set()
+        sender.join(WAIT)
+        assert took < WAIT / 2, took
+    finally:
+        server._close()
+        producer.close()
+
+
 def test_the_running_daemon_evicts_idle_streams(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
