@@ -174,17 +174,21 @@ def watch(
             parts = sock.recv_multipart()
             try:
                 kind, payload = decode_published(parts)
-            except FrameError as bad:
+                if kind != "status":
+                    # A v1 payload lacking a field, or one of another type, is skipped
+                    # like an undecodable one: watch reads any daemon, or impostor.
+                    line = _line(kind, payload, json_lines)
+            except (FrameError, KeyError, TypeError, ValueError) as bad:
                 stats.undecodable += 1
-                print(f"watch: skipped a message: {bad}", file=err)
+                print(f"watch: skipped a message: {type(bad).__name__}: {bad}", file=err)
                 continue
             if kind == "motion":
                 stats.predictions += 1
                 _check_seq(payload, last, stats, err)
-                print(_dump(kind, payload) if json_lines else format_prediction(payload), file=out)
+                print(line, file=out)
             elif kind == "error":
                 stats.errors += 1
-                print(_dump(kind, payload) if json_lines else format_error(payload), file=out)
+                print(line, file=out)
             else:
                 stats.statuses += 1
                 if json_lines:
@@ -204,6 +208,12 @@ def watch(
         if context is None:
             ctx.term()
     return stats
+
+
+def _line(kind: str, payload: dict[str, Any], json_lines: bool) -> str:
+    if json_lines:
+        return _dump(kind, payload)
+    return format_prediction(payload) if kind == "motion" else format_error(payload)
 
 
 def _dump(kind: str, payload: dict[str, Any]) -> str:

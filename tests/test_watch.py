@@ -155,3 +155,24 @@ def test_cli_exit_status(xpub, capsys) -> None:
     assert main(["watch", "--from", address, "--timeout", "0.1", "--count", "2"]) == 1
     assert "watch: 0 predictions" in capsys.readouterr().err
     assert main(["watch", "--from", address, "--timeout", "0.1"]) == 0
+
+
+@pytest.mark.parametrize("json_lines", [False, True])
+def test_a_malformed_v1_prediction_is_skipped(xpub, json_lines: bool) -> None:
+    import msgpack
+
+    sock, address = xpub
+    thread, result = start_watch(address, count=1, json_lines=json_lines)
+    wait_for_subscriptions(sock, 2)
+    good = msgpack.unpackb(prediction("s1", 0)[1])
+    lacking = {k: v for k, v in good.items() if k != "distance"}
+    binary = {**good, "label": b"walk", "distance": b"\x00"}
+    for payload in (binary,) if json_lines else (lacking, binary):
+        sock.send_multipart([b"motion/s1/", msgpack.packb(payload, use_bin_type=True)])
+    sock.send_multipart(prediction("s1", 1))
+    stats, out, err = finish(thread, result)
+    assert stats.undecodable == (1 if json_lines else 2)
+    assert stats.predictions == 1
+    assert len(out.splitlines()) == 1
+    assert "seq" in out
+    assert err.count("skipped a message") == stats.undecodable
