@@ -844,6 +844,73 @@ def test_stop_leaves_live_pub_producers_and_ends_the_drain(
         producer.close()
 
 
+def test_a_second_stop_skips_the_drain(
+    tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
+) -> None:
+    server = Server(make_config(tiny_bundle, http_bind="", drain_seconds=WAIT), context=context)
+    server.start()
+    try:
+        push = pusher(context, server.ingest_endpoints[0])
+        for block in blocks_of(motions["walk"], "d", 64):
+            push.send(encode(block))
+        wait_for(lambda: bool(server._ingest_poller.poll(10)), what="messages queued")
+        server.stop()
+        server.stop()  # a second signal
+        started_at = time.monotonic()
+        server.run()
+        assert time.monotonic() - started_at < WAIT / 2
+        assert metric(server, "motiond_messages_received_total") == 0  # queued, not drained
+    finally:
+        server._close()
+
+
+def test_declarations_not_claimed_within_the_ttl_after_a_reload_are_dropped(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    clock = [100.0]
+    server = Server(make_config(tiny_bundle, http_bind="", stream_ttl_seconds=5.0))
+    server.clock = lambda: clock[0]
+    server.start()
+    try:
+        for stream in ("back", "gone"):
+            declare = {"channels": list(golf.channels), "rate": 120.0}
+            accept_all(server, [encode_ingest(stream, 0, 0.0, full[:1], **declare)])
+        reload_now(server)
+        assert set(server._carry) == {"back", "gone"}
+        clock[0] = 104.0
+        accept_all(server, [encode_ingest("back", 1, 1 / 120, full[1:2])])
+        server._evict(clock[0])
+        assert set(server._carry) == {"gone"}  # within the TTL: still carried
+        clock[0] = 105.5
+        server._evict(clock[0])
+        assert server._carry == {}
+        assert set(server._declared) == {"back"}
+        accept_all(server, [encode_ingest("gone", 1, 1 / 120, full[1:2])])
+        assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 1
+    finally:
+        server.stop()
+        server._close()
+
+
+def test_the_watchdog_is_fed_while_serving(
+    tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch, context: zmq.Context[Any]
+) -> None:
+    address = f"@motiond-test-{uuid.uuid4().hex}"
+    listener = NotifyListener(address)
+    monkeypatch.setenv("NOTIFY_SOCKET", address)
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a ping every 0.1 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    try:
+        with serving(make_config(tiny_bundle, http_bind=""), context=context):
+            listener.wait("READY=1")
+            listener.wait("WATCHDOG=1")
+            listener.wait("WATCHDOG=1")
+    finally:
+        listener.close()
+
+
 def test_the_running_daemon_evicts_idle_streams(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
