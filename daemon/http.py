@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from types import TracebackType
+from typing import Any
 from urllib.parse import urlsplit
 
 from prometheus_client import CollectorRegistry
@@ -34,6 +35,26 @@ log = logging.getLogger(__name__)
 class _Server(ThreadingHTTPServer):
     daemon_threads = True  # a slow client must not hold up shutdown
     allow_reuse_address = True
+    #: Set by HealthServer.start: requests served at once (a thread each).
+    slots: threading.BoundedSemaphore
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        # Beyond the cap the connection is closed at once: clients that hold
+        # connections open must not make the daemon start a thread for each.
+        if not self.slots.acquire(blocking=False):
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.slots.release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
 
 
 class _Server6(_Server):
@@ -54,6 +75,8 @@ class HealthServer:
     request_timeout : float
         Socket timeout of one request, seconds (a client that sends nothing
         is dropped after it).
+    max_connections : int
+        Requests served at once; a connection beyond them is closed unanswered.
     clock : callable
         Monotonic seconds (injectable for tests).
     """
@@ -64,10 +87,14 @@ class HealthServer:
         *,
         stale_after: float = 10.0,
         request_timeout: float = 5.0,
+        max_connections: int = 16,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if stale_after <= 0:
             raise ValueError(f"stale_after must be > 0 seconds, got {stale_after}")
+        if max_connections < 1:
+            raise ValueError(f"max_connections must be >= 1, got {max_connections}")
+        self.max_connections = max_connections
         self.registry = registry
         self.stale_after = stale_after
         self.request_timeout = request_timeout
@@ -119,6 +146,7 @@ class HealthServer:
             raise RuntimeError("the HTTP server is already running; stop() it first")
         server_class = _Server6 if ":" in host else _Server
         server = server_class((host, port), self._handler_class())
+        server.slots = threading.BoundedSemaphore(self.max_connections)
         thread = threading.Thread(
             target=server.serve_forever,
             kwargs={"poll_interval": 0.1},

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import http.client
+import socket
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -111,3 +114,36 @@ def test_stop_is_bounded_and_frees_the_port() -> None:
     _, same = again.start("127.0.0.1", port)
     again.stop()
     assert same == port
+
+
+def test_connections_beyond_the_cap_are_closed_and_the_rest_served() -> None:
+    health = HealthServer(CollectorRegistry(), max_connections=2, request_timeout=TIMEOUT)
+    _, port = health.start("127.0.0.1", 0)
+    idle = []
+    try:
+        for _ in range(2):  # connect, send nothing: each holds a slot
+            idle.append(socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT))
+        deadline = time.monotonic() + TIMEOUT
+        while True:  # the two are taken once the server has accepted them
+            extra = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT)
+            extra.sendall(b"GET /readyz HTTP/1.0\r\n\r\n")
+            answer = extra.recv(100)
+            extra.close()
+            if answer == b"":
+                break  # closed unanswered: the cap
+            assert time.monotonic() < deadline, "a third connection was still served"
+        idle.pop().close()  # a slot frees once its handler times out or the peer goes
+        deadline = time.monotonic() + TIMEOUT + 2
+        while True:
+            try:
+                if get(f"http://127.0.0.1:{port}/readyz")[0] == 503:
+                    break
+            except (OSError, http.client.HTTPException):
+                pass  # closed unanswered: the freed slot is not released yet
+            assert time.monotonic() < deadline, "no request served after a slot freed"
+    finally:
+        for sock in idle:
+            sock.close()
+        health.stop()
+    with pytest.raises(ValueError, match="max_connections"):
+        HealthServer(CollectorRegistry(), max_connections=0)
