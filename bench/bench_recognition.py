@@ -10,8 +10,9 @@ For every fold of :func:`motiond.trainer.folds.subject_folds` (nine classes,
   through the daemon's pipeline, frame by frame, as ``motiond evaluate`` does.
 
 Class GPDMs are reused across folds when a class's training files are the
-same (``model_cache``): a class model depends only on its own trials, so the
-reuse changes no number and saves most of the fits. The paper's mode fits its
+same (``model_cache``): a class model depends only on its own trials (its
+mean is moved to the fold's preprocessing mean), so the reuse changes no
+number beyond float32 rounding and saves most of the fits. The paper's mode fits its
 shared GPDM on every fold.
 
 Printed: per fold the window accuracy of each mode; pooled over all folds

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -181,6 +182,31 @@ def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
     # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)
     np.testing.assert_allclose(d[:, m.classes_.index(first.label)], 0.0, atol=1e-2)
     assert z.shape[1] == m.prototypes_.shape[1]
+
+
+def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
+    # Two "folds" share the golf trials and differ in the sit ones, so their
+    # preprocessing means differ; golf's GPDM comes from the cache in the second.
+    items, _ = quick
+    golf = [it for it in items if it.label == "golf"]
+    sit = [it for it in items if it.label == "sit"]
+    assert golf
+    assert len(sit) >= 2
+    cfg = replace(QUICK, projection_centres=0)
+    cache: dict = {}
+    first = train(golf + sit[:1], cfg, model_cache=cache)
+    cached = train(golf + sit[1:], cfg, model_cache=cache)
+    fresh = train(golf + sit[1:], cfg)
+    shift = np.abs(first.model.preprocessor.mean_ - fresh.model.preprocessor.mean_).max()
+    assert shift > 0.1  # the means do differ
+    feats = fresh.model.preprocessor.features(load_motion(golf[0].path))
+    g = list(fresh.model.spaces).index("golf")
+    want = fresh.model.project(feats)[:, g]
+    got = cached.model.project(feats)[:, g]
+    np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
+    assert cached.manifest["thresholds"]["golf"] == pytest.approx(
+        fresh.manifest["thresholds"]["golf"], rel=1e-4
+    )
 
 
 def test_reduced_projection_is_what_the_bundle_runs(quick: tuple) -> None:

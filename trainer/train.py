@@ -31,6 +31,7 @@ Modes
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
@@ -309,6 +310,18 @@ class TrainedBundle:
     seconds: float = 0.0
 
 
+def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM:
+    """A class GPDM for features centred by ``prep``: ``mean_`` in raw feature units.
+
+    The cache keeps each model with ``mean_`` plus the preprocessing mean it
+    was fitted under (``at_fit``); a reuse subtracts the current one, which
+    leaves every centred pose, and so every latent point, as a fit here gives.
+    """
+    out = copy.copy(model)
+    out.mean_ = model.mean_ + prep.mean_ if at_fit else model.mean_ - prep.mean_
+    return out
+
+
 def _motion_frames(motion: Motion) -> int:
     return int(motion.frames.shape[0])
 
@@ -330,9 +343,11 @@ def train(
         Already loaded motions (others are loaded).
     model_cache : dict, optional
         Reuse of class GPDMs across calls (cross-validation): keyed by the
-        space, its sorted training files and the GPDM settings. Valid because a
-        class model depends only on its own trials: the Preprocessor's fitted
-        mean is subtracted again by every GPDM and its scale is 1.
+        space, its sorted training files and the GPDM settings. A class model
+        depends only on its own trials: each GPDM subtracts its own mean of
+        the features the Preprocessor centred (its scale is 1), so a model
+        fitted under another call's preprocessing mean is reused with its
+        ``mean_`` moved by the difference of the two means.
     """
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
@@ -354,12 +369,18 @@ def train(
     need: dict[str, list[np.ndarray]] = {}
     keys: dict[str, tuple[Any, ...]] = {}
     gpdm_params = {"n_rounds": cfg.gpdm_rounds, "bc_width_scale": cfg.bc_width_scale}
-    settings_key = (cfg.rate, cfg.max_frames, cfg.seed, *sorted(gpdm_params.items()))
+    settings_key = (
+        cfg.rate,
+        cfg.max_frames,
+        cfg.seed,
+        *sorted(gpdm_params.items()),
+        prep.scale_.tobytes(),  # the reuse below holds for one scale only
+    )
     for space, its in by_space.items():
         key = (space, tuple(sorted(str(it.path) for it in its)), settings_key)
         keys[space] = key
         if model_cache is not None and key in model_cache:
-            models[space] = model_cache[key]
+            models[space] = _recentred(model_cache[key], prep)
         else:
             need[space] = [(feats[it.path] - prep.mean_) / prep.scale_ for it in its]
     fit_summary: dict[str, dict[str, Any]] = {}
@@ -382,7 +403,7 @@ def train(
         for space in need:
             models[space] = fitted.models[space]
             if model_cache is not None:
-                model_cache[keys[space]] = fitted.models[space]
+                model_cache[keys[space]] = _recentred(fitted.models[space], prep, at_fit=True)
     models = {space: models[space] for space in by_space}
     reductions: dict[str, dict[str, Any]] = {}
     if cfg.projection_centres:
