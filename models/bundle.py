@@ -28,8 +28,8 @@ import hashlib
 import io
 import json
 import os
+import secrets
 import shutil
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -118,7 +118,10 @@ def write_bundle(
         raise BundleError(f"manifest is not JSON-ready: {exc}") from exc
     target.parent.mkdir(parents=True, exist_ok=True)
     # Build beside the target and rename, so a reader never sees half a bundle.
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    # Not mkdtemp, whose 0700 would stay with the bundle: made like any directory
+    # (the umask decides), a daemon running as another user can read it.
+    staging = target.with_name(f".{target.name}.{secrets.token_hex(8)}")
+    staging.mkdir()
     try:
         for name, data in names.items():
             dest = staging / name

@@ -2,7 +2,8 @@
 
 The paper normalises each invariant (column) by its maximum absolute value
 over the motions compared, then takes Euclidean distances between the rows:
-applied to its Table II this reproduces its Table III to the printed digits.
+applied to its Table II this reproduces its Table III within 0.006 (the
+largest gap, at Walk2-Golf3, is 0.7245 against a printed 0.73).
 """
 
 from __future__ import annotations

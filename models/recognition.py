@@ -24,7 +24,12 @@ the window's segments about the origin (layout
 O(1) work per frame (the daemon); both feed :func:`window_features`, so batch
 and streaming descriptors are the same numbers up to rounding. Sums are taken
 about the latent origin: latent coordinates of a model are O(1) around it
-(the training latents are centred), so the central moments lose no digits.
+(the training latents are centred). The central moments then cancel about
+(|centroid| / spread)^2 of their digits, and the batch prefix sums lose more
+on long curves: on the CMU trials the features differ from per-window
+:func:`~motiond.models.invariants.curve_invariants` by 1e-6 at most, but a
+window that barely moves (spread 1e-5, a unit from the origin) after
+thousands of frames loses its shape features.
 
 :class:`PrototypeMatcher` stores the descriptors of training windows (the
 prototypes), normalises columns (z-score, or the paper's division by the

@@ -109,6 +109,12 @@ def test_frame_rate_argument_beats_metadata_beats_time_column(tmp_path: Path) ->
     np.testing.assert_array_equal(motion.frames, [[1.0], [2.0], [3.0]])
 
 
+def test_csv_with_a_byte_order_mark(tmp_path: Path) -> None:
+    path = tmp_path / "bom.csv"
+    path.write_bytes(b"\xef\xbb\xbftime,a.tx\n0.0,1\n0.01,2\n")
+    assert read_csv(path).channels == ("a.tx",)
+
+
 def test_no_frame_rate_says_how_to_give_one(tmp_path: Path) -> None:
     with pytest.raises(MocapFormatError) as info:
         read_csv(_csv(tmp_path, "a.tx,a.ty\n1,2\n"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 
 import numpy as np
 import pytest
@@ -112,3 +113,21 @@ def test_arrays_never_pickle() -> None:
         npz_to_arrays(buffer.getvalue())
     data = npz_to_arrays(arrays_to_npz({"names": np.array(["walk", "run"]), "x": np.eye(2)}))
     assert data["names"].tolist() == ["walk", "run"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_a_bundle_directory_follows_the_umask(tmp_path, umask: int) -> None:
+    old = os.umask(umask)
+    try:
+        path = write_bundle(tmp_path / "model", {"a.bin": b"x"}, {"classes": ["walk"]})
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o777 & ~umask
+    assert (path / "a.bin").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_a_bundle_read_is_the_bytes_verified(bundle_dir) -> None:
+    bundle = read_bundle(bundle_dir)
+    (bundle_dir / "projection.onnx").write_bytes(b"changed after the check")
+    assert bundle.read_bytes("projection.onnx") == b"graph bytes"
+    assert bundle.sha256 == sha256_bytes((bundle_dir / MANIFEST).read_bytes())

@@ -132,6 +132,13 @@ def test_crlf_bvh_reads_the_same(tmp_path: Path) -> None:
     np.testing.assert_array_equal(crlf.frames, lf.frames)
 
 
+def test_a_byte_order_mark_is_not_part_of_the_first_line(tmp_path: Path) -> None:
+    plain = read_bvh(_write(tmp_path, HAND_BVH))
+    marked = tmp_path / "bom.bvh"
+    marked.write_bytes(b"\xef\xbb\xbf" + HAND_BVH.encode())
+    np.testing.assert_array_equal(read_bvh(marked).frames, plain.frames)
+
+
 def test_hand_written_bvh_round_trips(tmp_path: Path) -> None:
     first = read_bvh(_write(tmp_path, HAND_BVH))
     write_bvh(tmp_path / "again.bvh", first)

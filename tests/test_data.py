@@ -32,3 +32,18 @@ def test_cmu_index_lists_the_shared_files(cmu_dir, cmu_index) -> None:
     for row in cmu_index:
         assert (cmu_dir / row.file).is_file(), row.file
     assert {r.label for r in cmu_index} >= {"walk", "run", "jump", "kick", "golf", "skeleton"}
+
+
+def test_labels_table_with_a_byte_order_mark_and_padded_fields(tmp_path) -> None:
+    table = tmp_path / "labels.tsv"
+    table.write_bytes(b"\xef\xbb\xbffile\tlabel\r\n a/a_01.amc \trun \r\n\r\n")
+    (row,) = read_index(table)
+    assert (row.file, row.label) == ("a/a_01.amc", "run")
+
+
+@pytest.mark.parametrize("row", ["a/a_02.amc\n", "a/a_02.amc\t \n", "\twalk\n"])
+def test_a_row_without_file_or_label_names_its_line(tmp_path, row: str) -> None:
+    table = tmp_path / "labels.tsv"
+    table.write_text("file\tlabel\na/a_01.amc\twalk\n" + row)
+    with pytest.raises(ConfigError, match=r"labels.tsv:3: a row needs a file and a label"):
+        read_index(table)

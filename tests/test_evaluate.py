@@ -9,7 +9,9 @@ import pytest
 
 from motiond.cli import main
 from motiond.daemon.model import load_model
+from motiond.errors import SpecError
 from motiond.trainer.evaluate import EVALUATION_FORMAT, evaluate
+from motiond.trainer.loader import load_motion
 from motiond.trainer.train import LabelledFile, find_labelled
 
 pytestmark = pytest.mark.data
@@ -48,6 +50,23 @@ def test_unseen_classes_are_scored_as_rejection(tiny_bundle: Path, cmu_dir: Path
     assert u["windows"] == windows > 0
     unknown = sum(p.label == "unknown" for v in ev.predictions.values() for p in v)
     assert u["unknown_rate"] == pytest.approx(unknown / windows)
+
+
+def test_files_the_bundle_cannot_score_are_refused_by_name(
+    tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]
+) -> None:
+    model = load_model(tiny_bundle)
+    path, label = tiny_held_out[0]
+    motion = load_motion(path)
+    item = [LabelledFile(path, label, "held-out")]
+    keep = [c for c in motion.channels if c != model.preprocessor.input_channels_[-1]]
+    for changed, why in (
+        (motion.select(keep), "missing channels"),
+        (motion.replace(up_axis="z"), "up axis"),
+        (motion.replace(length_unit_m=1.0), "units of 1 m"),
+    ):
+        with pytest.raises(SpecError, match=rf"^{path}: .*{why}"):
+            evaluate(model, item, motions={path: changed})
 
 
 def test_train_inspect_evaluate_commands(

@@ -42,3 +42,8 @@ def test_dask_cluster_of_two_worker_processes() -> None:
 def test_unreachable_scheduler_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="Dask scheduler"):
         run_parallel(_work, range(2), scheduler="tcp://127.0.0.1:9", connect_timeout=2.0)
+
+
+def test_zero_jobs_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="n_jobs must not be 0"):
+        run_parallel(_work, range(2), n_jobs=0)

@@ -79,6 +79,32 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
         TrainConfig(mode="fast")
     with pytest.raises(ConfigError, match="at least 2"):
         TrainConfig(window_seconds=0.01)
+    with pytest.raises(ConfigError, match="longer than window_seconds"):
+        TrainConfig(window_seconds=1.0, hop_seconds=2.0)
+    with pytest.raises(ConfigError, match="n_jobs must not be 0"):
+        TrainConfig(n_jobs=0)
+
+
+def test_a_file_listed_twice_is_refused(cmu_dir: Path, tmp_path: Path) -> None:
+    table = tmp_path / "labels.tsv"
+    table.write_text("file\tlabel\n16/16_15.amc\twalk\n09/09_01.amc\trun\n16/16_15.amc\trun\n")
+    with pytest.raises(ConfigError, match=r"16/16_15.amc is listed twice \(as 'walk' and 'run'\)"):
+        find_labelled(cmu_dir, table)
+
+
+def test_training_refuses_non_finite_values_and_mixed_units_naming_the_file(
+    cmu_dir: Path,
+) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])[:3]
+    motions = {it.path: load_motion(it.path) for it in items}
+    bad = items[1].path
+    frames = motions[bad].frames.copy()
+    frames[7, 4] = np.nan
+    with pytest.raises(ConfigError, match=rf"{bad}: frame 7 channel \S+ is nan"):
+        train(items, QUICK, motions={**motions, bad: motions[bad].replace(frames=frames)})
+    metres = motions[bad].replace(length_unit_m=1.0)
+    with pytest.raises(ConfigError, match=rf"mix length units: .* {bad} in 1 m"):
+        train(items, QUICK, motions={**motions, bad: metres})
 
 
 def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> None:

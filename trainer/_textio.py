@@ -21,11 +21,15 @@ ROTATION_AXES = ("rx", "ry", "rz")
 def read_lines(path: Path) -> list[str]:
     """The lines of a text file, CRLF and LF alike, without line terminators.
 
-    Bytes that are not UTF-8 are kept (as surrogate escapes) rather than
-    rejected: they can only sit in comments or in names, and names are
-    compared with names read the same way.
+    A UTF-8 byte-order mark is dropped. Bytes that are not UTF-8 are kept
+    (as surrogate escapes) rather than rejected: they can only sit in
+    comments or in names, and names are compared with names read the same
+    way.
     """
-    text = path.read_bytes().decode("utf-8", errors="surrogateescape")
+    data = path.read_bytes()
+    # A byte-order mark (some Windows editors write one) is not part of the first line.
+    data = data.removeprefix(b"\xef\xbb\xbf")
+    text = data.decode("utf-8", errors="surrogateescape")
     return text.replace("\r\n", "\n").split("\n")
 
 

@@ -17,6 +17,7 @@ The JSON form (``--json``) is documented in docs/evaluation.md.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from motiond.daemon.events import Prediction
 from motiond.daemon.model import Model
 from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import FrameBlock
+from motiond.errors import MotiondError, SpecError
 from motiond.models.motion import Motion
 from motiond.models.recognition import UNKNOWN
 from motiond.trainer.loader import load_motion
@@ -147,6 +149,26 @@ def _stream_frames(motion: Motion) -> tuple[NDArray[np.float32], tuple[str, ...]
     return np.ascontiguousarray(motion.frames, dtype=np.float32), tuple(motion.channels)
 
 
+def _check_scorable(model: Model, path: Path, motion: Motion) -> None:
+    """Refuse a file whose conventions the bundle was not trained with, naming it.
+
+    The pipeline takes channels by name only; a file of another root rotation
+    order, up axis or length unit would be scored, wrongly, without this.
+    """
+    try:
+        model.preprocessor.inputs(motion)
+    except MotiondError as err:
+        detail = str(err).removeprefix(f"{motion.source}: ").removeprefix(f"{path}: ")
+        raise SpecError(f"{path}: cannot be scored with this bundle: {detail}") from None
+    trained = (model.manifest.get("units") or {}).get("length_unit_m")
+    unit = motion.length_unit_m
+    if trained is not None and unit is not None and not math.isclose(unit, trained):
+        raise SpecError(
+            f"{path}: its lengths are in units of {unit:g} m, the bundle was trained on "
+            f"{trained:g} m; convert the file's translations first"
+        )
+
+
 def evaluate(
     model: Model,
     items: Sequence[LabelledFile],
@@ -169,7 +191,10 @@ def evaluate(
     cfg = settings or PipelineSettings(max_streams=max(len(items), 1))
     pipe = Pipeline(model, cfg)
     loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
+    for it in items:
+        _check_scorable(model, it.path, loaded[it.path])
     names = [f"{i}:{it.path.name}" for i, it in enumerate(items)]
+    path_of = dict(zip(names, (it.path for it in items), strict=True))
     data = [_stream_frames(loaded[it.path]) for it in items]
     rates = [float(loaded[it.path].frame_rate) for it in items]
     preds: dict[str, list[Prediction]] = {n: [] for n in names}
@@ -196,7 +221,11 @@ def evaluate(
         out, errors, stats = pipe.process(blocks)
         seconds += time.perf_counter() - t0
         if errors:
-            raise RuntimeError(f"the pipeline rejected evaluation frames: {errors[:3]}")
+            refused = errors[0]
+            raise SpecError(
+                f"{path_of[str(refused.stream)]}: the pipeline refused its frames "
+                f"({refused.reason}: {refused.detail})"
+            )
         inference += sum(stats.inference_seconds)
         n_windows += stats.windows
         for p in out:

@@ -54,6 +54,8 @@ def run_parallel(
     list
         The results, in the order of ``items``.
     """
+    if n_jobs == 0:
+        raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
     work: Sequence[Any] = list(items)
     if scheduler is not None:
         return _run_dask(func, work, scheduler, connect_timeout)

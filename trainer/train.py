@@ -169,6 +169,14 @@ class TrainConfig:
             low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        if self.n_jobs == 0:
+            raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
+        if self.hop_frames > self.window_frames:
+            raise ConfigError(
+                f"hop_seconds={self.hop_seconds} is longer than window_seconds="
+                f"{self.window_seconds}: frames between windows would never be classified "
+                "(and serve would refuse the bundle); use a hop <= the window"
+            )
 
     @property
     def window_frames(self) -> int:
@@ -256,9 +264,17 @@ def find_labelled(
         raise ConfigError(f"data folder {root} does not exist")
     items: list[LabelledFile] = []
     if labels is not None:
+        seen: dict[str, str] = {}
         for row in read_index(labels):
             if row.label == SKELETON_LABEL:
                 continue
+            if row.file in seen:
+                # Twice would weigh one trial double; under two labels it is both.
+                raise ConfigError(
+                    f"{labels}: {row.file} is listed twice (as {seen[row.file]!r} and "
+                    f"{row.label!r}); keep one row per file"
+                )
+            seen[row.file] = row.label
             items.append(
                 LabelledFile(root / row.file, row.label, row.subject or str(Path(row.file).parent))
             )
@@ -322,6 +338,29 @@ def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM
     return out
 
 
+def _check_training_data(loaded: Mapping[Path, Motion]) -> None:
+    """Refuse files that would spoil every class's fit, naming them.
+
+    A NaN makes the preprocessing mean NaN (and the first class's fit fail,
+    whichever file held it); files in other length units would be mixed.
+    """
+    for path, motion in loaded.items():
+        if not np.isfinite(motion.frames).all():
+            row, col = np.argwhere(~np.isfinite(motion.frames))[0]
+            raise ConfigError(
+                f"{path}: frame {row} channel {motion.channels[col]} is "
+                f"{motion.frames[row, col]}; fix or leave out the file"
+            )
+    units = {p: m.length_unit_m for p, m in loaded.items() if m.length_unit_m is not None}
+    if units and max(units.values()) > min(units.values()) * (1 + 1e-9):
+        small = min(units, key=lambda p: units[p])
+        large = max(units, key=lambda p: units[p])
+        raise ConfigError(
+            f"the files mix length units: {small} in {units[small]:g} m, {large} in "
+            f"{units[large]:g} m; convert them to one unit first"
+        )
+
+
 def _motion_frames(motion: Motion) -> int:
     return int(motion.frames.shape[0])
 
@@ -352,6 +391,7 @@ def train(
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
     loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
+    _check_training_data(loaded)
     ordered = [loaded[it.path] for it in items]
     prep = Preprocessor(target_rate=cfg.rate).fit(ordered)
     feats = {it.path: prep.features(loaded[it.path]) for it in items}

@@ -36,10 +36,17 @@ def read_index(path: str | Path) -> list[IndexRow]:
     """Read a tab-separated labels table with at least ``file`` and ``label`` columns.
 
     ``INDEX.tsv`` of the CMU sample is such a table; rows labelled
-    ``skeleton`` name ASF files. Extra columns are kept in ``fields``.
+    ``skeleton`` name ASF files. Extra columns are kept in ``fields``. UTF-8,
+    with or without a byte-order mark; blank lines are skipped, and ``file``
+    and ``label`` (stripped of spaces) must be set in every other row.
+
+    Raises
+    ------
+    ConfigError
+        A missing column, or a row without its file or label (naming the line).
     """
     path = Path(path)
-    with path.open(newline="", encoding="utf-8") as fh:
+    with path.open(newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh, delimiter="\t")
         missing = {"file", "label"} - set(reader.fieldnames or ())
         if missing:
@@ -49,11 +56,17 @@ def read_index(path: str | Path) -> list[IndexRow]:
             )
         rows = []
         for rec in reader:
+            file, label = (str(rec.get(k) or "").strip() for k in ("file", "label"))
+            if not file or not label:
+                raise ConfigError(
+                    f"{path}:{reader.line_num}: a row needs a file and a label, got "
+                    f"file={file!r} label={label!r}; fill them in or delete the row"
+                )
             frames = rec.get("frames", "")
             rows.append(
                 IndexRow(
-                    file=rec["file"],
-                    label=rec["label"],
+                    file=file,
+                    label=label,
                     subject=rec.get("subject", "") or "",
                     frames=int(frames) if frames and frames.isdigit() else None,
                     fields=dict(rec),
