@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from motiond.daemon.model import load_model
-from motiond.errors import BundleError, ConfigError
+from motiond.errors import BundleError, ConfigError, SpecError
+from motiond.models.motion import Motion
 from motiond.models.recognition import window_features, window_sums
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.loader import load_motion
@@ -83,6 +84,11 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
         TrainConfig(window_seconds=1.0, hop_seconds=2.0)
     with pytest.raises(ConfigError, match="n_jobs must not be 0"):
         TrainConfig(n_jobs=0)
+    p.write_text('root_joint = "Hips"\nexclude_joints = ["LeftHand", "RightHand"]\n')
+    cfg = TrainConfig.from_toml(p)
+    assert (cfg.root_joint, cfg.exclude_joints) == ("Hips", ("LeftHand", "RightHand"))
+    with pytest.raises(ConfigError, match="exclude_joints"):
+        TrainConfig(exclude_joints="LeftHand")  # type: ignore[arg-type]
 
 
 def test_a_file_listed_twice_is_refused(cmu_dir: Path, tmp_path: Path) -> None:
@@ -232,6 +238,31 @@ def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
     np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
     assert cached.manifest["thresholds"]["golf"] == pytest.approx(
         fresh.manifest["thresholds"]["golf"], rel=1e-4
+    )
+
+
+def test_another_root_joint_name_trains_the_same_model(quick: tuple) -> None:
+    # As a BVH file names its root "Hips": the same frames under other names.
+    items, _ = quick
+
+    def renamed(motion: Motion) -> Motion:
+        channels = [c.replace("root.", "Hips.", 1) for c in motion.channels]
+        orders = {("Hips" if j == "root" else j): o for j, o in motion.rotation_orders.items()}
+        return motion.replace(channels=tuple(channels), rotation_orders=orders)
+
+    train_items = items[:-1]
+    cmu = {it.path: load_motion(it.path) for it in train_items}
+    bvh_like = {p: renamed(m) for p, m in cmu.items()}
+    want = train(train_items, QUICK, motions=cmu)
+    with pytest.raises(SpecError, match="root joint 'root'"):
+        train(train_items, QUICK, motions=bvh_like)
+    got = train(train_items, replace(QUICK, root_joint="Hips"), motions=bvh_like)
+    assert got.model.preprocessor.root_joint == "Hips"
+    assert got.manifest["thresholds"] == want.manifest["thresholds"]
+    probe = load_motion(items[-1].path)
+    np.testing.assert_array_equal(
+        got.model.project(got.model.preprocessor.features(renamed(probe))),
+        want.model.project(want.model.preprocessor.features(probe)),
     )
 
 

@@ -57,7 +57,7 @@ from motiond.data import read_index
 from motiond.errors import ConfigError
 from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.motion import Motion
-from motiond.models.preprocess import Preprocessor
+from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
 from motiond.models.recognition import FeatureSpec, PrototypeMatcher, window_features, window_sums
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
@@ -121,6 +121,12 @@ class TrainConfig:
         told otherwise; 1: none).
     seed : int
         Segment selection seed.
+    root_joint : str
+        The joint whose translation and rotation are the body's (``root`` in
+        CMU ASF/AMC; e.g. ``Hips`` in most BVH files).
+    exclude_joints : tuple of str
+        Joints left out of the features (default: the CMU hands and toes,
+        the paper's 50 DOFs).
     n_jobs : int
         Parallel GPDM fits (local processes).
     name : str
@@ -141,6 +147,8 @@ class TrainConfig:
     rejection_k: float = 5.0
     smoothing_windows: int = 5
     seed: int = 0
+    root_joint: str = "root"
+    exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -148,6 +156,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not isinstance(self.root_joint, str) or not self.root_joint:
+            raise ConfigError(f"root_joint must be a joint name, got {self.root_joint!r}")
+        joints = self.exclude_joints
+        if isinstance(joints, str) or not all(isinstance(j, str) and j for j in joints):
+            raise ConfigError(f"exclude_joints must be a list of joint names, got {joints!r}")
+        object.__setattr__(self, "exclude_joints", tuple(joints))  # a TOML list, kept as tuple
         for name in (
             "rate",
             "window_seconds",
@@ -393,7 +407,9 @@ def train(
     loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
     _check_training_data(loaded)
     ordered = [loaded[it.path] for it in items]
-    prep = Preprocessor(target_rate=cfg.rate).fit(ordered)
+    prep = Preprocessor(
+        target_rate=cfg.rate, root_joint=cfg.root_joint, exclude_joints=cfg.exclude_joints
+    ).fit(ordered)
     feats = {it.path: prep.features(loaded[it.path]) for it in items}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
@@ -413,6 +429,8 @@ def train(
         cfg.rate,
         cfg.max_frames,
         cfg.seed,
+        cfg.root_joint,
+        cfg.exclude_joints,
         *sorted(gpdm_params.items()),
         prep.scale_.tobytes(),  # the reuse below holds for one scale only
     )

@@ -70,6 +70,7 @@ def _train_config(args: argparse.Namespace) -> Any:
         "rejection_k": args.rejection_k,
         "smoothing_windows": args.smoothing,
         "projection_centres": args.centres,
+        "root_joint": args.root_joint,
         "name": args.name,
     }
     if args.config:
@@ -282,6 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="M",
         help="most back-constraint centres per class in the projection (200; 0: all)",
+    )
+    p.add_argument(
+        "--root-joint",
+        metavar="JOINT",
+        help="the joint that carries the body's translation (root; e.g. Hips in BVH)",
     )
     p.add_argument("--name", help="model name in the manifest (default: the folder's name)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
