@@ -126,8 +126,9 @@ def write_bundle(
         for name, data in names.items():
             dest = staging / name
             dest.parent.mkdir(parents=True, exist_ok=True)
-            dest.write_bytes(data)
-        (staging / MANIFEST).write_text(text, encoding="utf-8")
+            _write_durably(dest, data)
+        _write_durably(staging / MANIFEST, text.encode("utf-8"))
+        _fsync_dir(staging)
         if target.exists():
             old = target.with_name(f".{target.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -136,10 +137,28 @@ def write_bundle(
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(staging, target)
+        _fsync_dir(target.parent)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return target
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    # On disk before the rename publishes it: a crash leaves the old bundle or
+    # the new one, not a new one of empty files.
+    with path.open("wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @dataclass(frozen=True)
