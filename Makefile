@@ -2,6 +2,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+PY_OK := import sys; sys.exit(sys.version_info < (3, 11))
 # Where the CMU data lives; tests and the demo read it from here.
 MOTIOND_DATA ?= $(abspath ../shared/data)
 export MOTIOND_DATA
@@ -9,7 +10,11 @@ export MOTIOND_DATA
 .PHONY: demo test lint typecheck unit wheel-check clean
 
 $(BIN)/motiond: pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@# A venv of an older Python (made before, or by another PYTHON) is made again.
+	if ! $(BIN)/python -c '$(PY_OK)' 2>/dev/null; then \
+	  $(PYTHON) -c '$(PY_OK)' || { echo "motiond needs Python >= 3.11: make PYTHON=python3.11 ..." >&2; exit 1; }; \
+	  rm -rf $(VENV) && $(PYTHON) -m venv $(VENV); \
+	fi
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
@@ -42,7 +47,7 @@ unit: $(BIN)/motiond
 wheel-check: $(BIN)/motiond
 	rm -rf build/wheel-check && mkdir -p build/wheel-check
 	$(BIN)/python -m pip wheel --quiet --no-deps --wheel-dir build/wheel-check .
-	$(PYTHON) -m venv build/wheel-check/venv
+	$(BIN)/python -m venv build/wheel-check/venv
 	build/wheel-check/venv/bin/python -m pip install --quiet build/wheel-check/motiond-*.whl
 	cd build/wheel-check && venv/bin/python ../../tests/wheel_smoke.py
 

@@ -9,6 +9,11 @@ BIN=$1
 DATA=$2
 WORK=$3
 CMU="$DATA/cmu"
+if [ ! -f "$CMU/INDEX.tsv" ]; then
+  echo "demo: no CMU sample at $CMU (INDEX.tsv missing); put it at ../shared/data/cmu" >&2
+  echo "      or point MOTIOND_DATA at the folder that holds cmu/: make demo MOTIOND_DATA=DIR" >&2
+  exit 2
+fi
 HELD="05/05_01.amc 127/127_06.amc 16/16_07.amc 64/64_07.amc 135/135_09.amc 14/14_32.amc"
 mkdir -p "$WORK"
 
@@ -18,7 +23,8 @@ awk -F'\t' -v held="^($held_re)\$" 'NR == 1 || ($1 !~ held && $3 != "box")' \
   "$CMU/INDEX.tsv" > "$WORK/train.tsv"
 
 if [ ! -f "$WORK/bundle/manifest.json" ]; then
-  echo "== training on $(($(wc -l < "$WORK/train.tsv") - 1)) rows of INDEX.tsv (about 2 minutes on 2 cores)"
+  trials=$(awk -F'\t' 'NR > 1 && $3 != "skeleton"' "$WORK/train.tsv" | wc -l)
+  echo "== training on $trials trials of INDEX.tsv (2-5 minutes on 2 cores)"
   "$BIN/motiond" train --data "$CMU" --labels "$WORK/train.tsv" --out "$WORK/bundle" \
     --jobs 2 --name cmu-demo --overwrite
 else
@@ -31,7 +37,8 @@ PUBLISH=tcp://127.0.0.1:15556
 "$BIN/motiond" serve --model "$WORK/bundle" --ingest-bind "$INGEST" --publish-bind "$PUBLISH" \
   --http-bind 127.0.0.1:0 --log-format text --publish-mode change &
 SERVE=$!
-trap 'kill $SERVE 2>/dev/null || true' EXIT INT TERM
+trap 'kill $SERVE 2>/dev/null || true' EXIT
+trap 'kill $SERVE 2>/dev/null; exit 130' INT TERM
 sleep 3
 
 files=""
