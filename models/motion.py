@@ -131,10 +131,19 @@ class Motion:
         return self.frames[:, int(self.index([name])[0])]
 
     def select(self, names: Iterable[str]) -> Motion:
-        """A motion with only ``names``, in that order."""
+        """A motion with only ``names``, in that order.
+
+        A joint's rotation order keeps the axes whose rotation channels are
+        kept (a rotation left out is a rotation by 0); a joint left without
+        any loses its order.
+        """
         names = list(names)
-        joints = {split_channel(n)[0] for n in names}
-        orders = {j: o for j, o in self.rotation_orders.items() if j in joints}
+        kept = set(names)
+        orders = {}
+        for joint, order in self.rotation_orders.items():
+            axes = "".join(a for a in order if f"{joint}.r{a}" in kept)
+            if axes:
+                orders[joint] = axes
         return self.replace(
             frames=self.frames[:, self.index(names)], channels=tuple(names), rotation_orders=orders
         )

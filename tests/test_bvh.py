@@ -289,6 +289,21 @@ def test_rotation_channels_written_reversed(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.select(motion.channels).frames, motion.frames)
 
 
+def test_a_selected_motion_keeps_the_orders_of_its_own_rotations(tmp_path: Path) -> None:
+    motion = Motion(
+        frames=np.array([[1.0, 2.0, 3.0, 4.0, 5.0]]),
+        channels=("hip.rx", "hip.ry", "hip.rz", "hip.tx", "knee.rx"),
+        frame_rate=30.0,
+        rotation_orders={"hip": "zxy", "knee": "x"},
+    )
+    part = motion.select(["hip.tx", "hip.rz", "hip.rx"])  # hip.ry and the knee left out
+    assert part.rotation_orders == {"hip": "zx"}
+    write_bvh(tmp_path / "part.bvh", part)  # the full "zxy" would be refused
+    back = read_bvh(tmp_path / "part.bvh")
+    assert back.rotation_orders["hip"] == "zx"
+    np.testing.assert_array_equal(back.select(part.channels).frames, part.frames)
+
+
 def test_write_rejects_what_bvh_cannot_hold(tmp_path: Path) -> None:
     frames = np.zeros((2, 2))
     with pytest.raises(SpecError, match="bone length"):

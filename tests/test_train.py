@@ -84,6 +84,9 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
         TrainConfig(window_seconds=1.0, hop_seconds=2.0)
     with pytest.raises(ConfigError, match="n_jobs must not be 0"):
         TrainConfig(n_jobs=0)
+    for bad in (-1.0, float("nan"), "5"):
+        with pytest.raises(ConfigError, match="rejection_k"):
+            TrainConfig(rejection_k=bad)  # type: ignore[arg-type]
     p.write_text('root_joint = "Hips"\nexclude_joints = ["LeftHand", "RightHand"]\n')
     cfg = TrainConfig.from_toml(p)
     assert (cfg.root_joint, cfg.exclude_joints) == ("Hips", ("LeftHand", "RightHand"))

@@ -183,6 +183,10 @@ class TrainConfig:
             low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        k = self.rejection_k
+        if isinstance(k, bool) or not isinstance(k, int | float) or not np.isfinite(k) or k < 0:
+            # Checked here, not only by the matcher after minutes of fits.
+            raise ConfigError(f"rejection_k must be a finite number >= 0, got {k!r}")
         if self.n_jobs == 0:
             raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
         if self.hop_frames > self.window_frames:
