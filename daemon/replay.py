@@ -51,7 +51,7 @@ class ReplayStats:
     streams, messages, frames : int
         Streams replayed, messages and frames sent.
     seconds : float
-        From the first send to the last.
+        From the start (the schedule's time 0) to the last send.
     interrupted : bool
         Whether Ctrl-C (or ``stop``) ended it early.
     """
