@@ -627,17 +627,21 @@ class Server:
         """A stream's message since a reload: what it declared before, added.
 
         The declaration is carried until the new pipeline holds the stream
-        (:meth:`_process`): a first message it refuses must not lose it.
+        (:meth:`_process`): a first message it refuses must not lose it. What
+        a message declares itself replaces the carried part, for the stream's
+        later messages too.
         """
         old = self._carry.get(block.stream)
         if old is None:
             return block
         batch.carried.add(block.stream)
-        return replace(
-            block,
-            channels=block.channels if block.channels is not None else old.channels,
-            rate=block.rate if block.rate is not None else old.rate,
+        new = _Declaration(
+            block.channels if block.channels is not None else old.channels,
+            block.rate if block.rate is not None else old.rate,
         )
+        if new != old:
+            self._carry[block.stream] = new
+        return replace(block, channels=new.channels, rate=new.rate)
 
     def _declares(self, block: FrameBlock, batch: _Batch) -> None:
         """Note a block that declares channels or rate (it may change its stream's width)."""
@@ -884,14 +888,9 @@ class Server:
                     self._pull.unbind(endpoint)
                 except zmq.ZMQError as err:
                     log.warning("cannot unbind %s: %s", endpoint, err)
-        if self._sub is not None:
-            # Live PUB producers would otherwise keep the drain busy for all of
-            # drain_seconds; what the SUB socket already queued is still read.
-            for endpoint in self.config.ingest_connect:
-                try:
-                    self._sub.disconnect(endpoint)
-                except zmq.ZMQError as err:
-                    log.warning("cannot disconnect %s: %s", endpoint, err)
+        # The SUB socket of ingest_connect stays connected: disconnecting or
+        # unsubscribing drops what it already queued. With producers still
+        # publishing, the drain then takes new input for all of drain_seconds.
         deadline = self.clock() + self.config.drain_seconds
         drained = 0
         while self.clock() < deadline and not self._hurry.is_set():

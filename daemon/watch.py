@@ -211,9 +211,9 @@ def watch(
 
 
 def _line(kind: str, payload: dict[str, Any], json_lines: bool) -> str:
-    if json_lines:
-        return _dump(kind, payload)
-    return format_prediction(payload) if kind == "motion" else format_error(payload)
+    # The text form is made either way: it is what checks the fields.
+    text = format_prediction(payload) if kind == "motion" else format_error(payload)
+    return _dump(kind, payload) if json_lines else text
 
 
 def _dump(kind: str, payload: dict[str, Any]) -> str:

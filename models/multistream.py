@@ -23,7 +23,8 @@ has a ring of its own, ``R`` sized for its rate: a fast stream's long history
 costs its own rows, not every slot's. A group ends with its last slot. A slot may
 appear several times in a batch; steps 2-3 handle that with segmented shifts
 and sums over the slot-sorted batch, and step 4 loops over sub-rounds only when
-a slot brings more frames than its ring has room for.
+a slot brings more frames than the smallest ring has room for (one bound for
+every group keeps the rounds one loop).
 
 Numerical equality with :class:`PreprocessStream`: with ``exact=True`` the root
 rotation goes through :func:`~motiond.models.rotation.euler_to_matrix` and
@@ -373,15 +374,21 @@ class MultiStreamPreprocessor:
             raise SlotError(f"slot {slot} is already open; close or reset it")
         rate = float(frame_rate)
         group = self._group_of_rate.get(rate)
+        created = group is None
         if group is None:
             group = self._new_group(_RateGroup(rate, self.spec.rate_))  # checks the rate
-        if slot >= self._capacity:
-            capacity = self._capacity
-            while capacity <= slot:
-                capacity *= 2
-            self._grow(capacity)
-        ring = self._rings[group]
-        self._row[slot] = ring.take() if ring is not None else -1
+        try:
+            if slot >= self._capacity:
+                capacity = self._capacity
+                while capacity <= slot:
+                    capacity *= 2
+                self._grow(capacity)
+            ring = self._rings[group]
+            self._row[slot] = ring.take() if ring is not None else -1
+        except BaseException:  # e.g. MemoryError: a group with no member must not stay
+            if created:
+                self._end_group(group)
+            raise
         self._members[group] += 1
         self._group[slot] = group
         self._rate[slot] = rate
@@ -437,11 +444,14 @@ class MultiStreamPreprocessor:
         self._group[slot] = -1
         self._members[g] -= 1
         if self._members[g] == 0:
-            group = self._groups[g]
-            assert group is not None
-            del self._group_of_rate[group.rate_in]
-            self._groups[g] = self._rings[g] = None
-            self._set_room()
+            self._end_group(g)
+
+    def _end_group(self, g: int) -> None:
+        group = self._groups[g]
+        assert group is not None
+        del self._group_of_rate[group.rate_in]
+        self._groups[g] = self._rings[g] = None
+        self._set_room()
 
     def latency_frames(self, slot: int) -> int:
         """Input frames a feature frame of ``slot`` waits for, as ``PreprocessStream``'s."""
@@ -520,7 +530,7 @@ class MultiStreamPreprocessor:
         if counts.max() <= n_round:
             out_slots, out_frames = self._resample(s, features, (starts, counts, su))
         else:
-            # A slot brings more frames than its ring has room for: sub-rounds of at most
+            # A slot brings more frames than the smallest ring has room for: sub-rounds of at most
             # n_round frames per slot, each slot's frames in order across rounds.
             rank = np.arange(s.shape[0]) - np.repeat(starts, counts)
             sub = rank // n_round

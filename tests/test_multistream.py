@@ -376,3 +376,22 @@ def test_cmu_streams_equal_transform(cmu_motions, root: str, normalize: bool) ->
     # Stream 0 is the whole first trial: the batch transform.
     whole = spec.transform(cmu_motions[0]) if normalize else spec.features(cmu_motions[0])
     np.testing.assert_allclose(np.concatenate(got[0]), whole, rtol=1e-9, atol=1e-9)
+
+
+def test_a_failed_open_leaves_no_rate_group(monkeypatch: pytest.MonkeyPatch) -> None:
+    from motiond.models import multistream
+
+    ms = MultiStreamPreprocessor(_spec("velocity", True, None))
+    ms.open(0, 120.0)
+
+    def no_memory(self: object) -> int:
+        raise MemoryError
+
+    monkeypatch.setattr(multistream._Ring, "take", no_memory)
+    with pytest.raises(MemoryError):
+        ms.open(1, 60.0)
+    assert ms.n_rate_groups == 1
+    assert not ms.is_open(1)
+    monkeypatch.undo()
+    ms.open(1, 60.0)  # and the rate can be opened once memory is there
+    assert ms.n_rate_groups == 2

@@ -741,6 +741,32 @@ def test_a_refused_first_message_after_a_reload_keeps_the_declaration(
         assert not server._carry  # held again: nothing more to carry
 
 
+def test_a_declaration_after_a_reload_is_what_the_streams_next_messages_get(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    model_channels = list(load_model(tiny_bundle).channels)
+    reordered = model_channels[::-1]  # as many as the model's: no flush splits the batch
+    frames = golf.frames[:, [golf.channels.index(c) for c in reordered]].astype(np.float32)
+    with started(tiny_bundle) as server:
+        first = encode_ingest("s", 0, 0.0, frames[:1], channels=reordered, rate=120.0)
+        accept_all(server, [first])
+        reload_now(server)
+        # One batch: a new rate declared, then a message that declares nothing.
+        accept_all(
+            server,
+            [
+                encode_ingest("s", 1, 0.01, frames[1:2], rate=100.0),
+                encode_ingest("s", 2, 0.02, frames[2:3]),
+            ],
+        )
+        assert server.pipeline is not None
+        held = server.pipeline._streams["s"]
+        assert (held.rate, held.next_seq) == (100.0, 3)
+        assert server._declared["s"] == type(server._declared["s"])(tuple(reordered), 100.0)
+        assert metric(server, "motiond_stream_gaps_total") == 0
+
+
 def test_a_rejected_copy_does_not_hide_the_accepted_declaration(
     tiny_bundle: Path, motions: dict[str, Motion]
 ) -> None:
@@ -803,26 +829,28 @@ def test_stop_classifies_what_was_already_received(
         server._close()
 
 
-def test_stop_leaves_live_pub_producers_and_ends_the_drain(
+def test_stop_drains_what_the_sub_socket_queued_within_drain_seconds(
     tiny_bundle: Path, motions: dict[str, Motion], context: zmq.Context[Any]
 ) -> None:
     endpoint = f"inproc://producer-{uuid.uuid4().hex}"
     producer = context.socket(zmq.PUB)
     producer.linger = 0
     producer.bind(endpoint)
-    config = make_config(tiny_bundle, ingest_bind="", ingest_connect=[endpoint], drain_seconds=WAIT)
+    config = make_config(tiny_bundle, ingest_bind="", ingest_connect=[endpoint], drain_seconds=1.0)
     server = Server(config, context=context)
     server.start()
     try:
-        producer.send(PROBE)  # a PUB producer that never stops sending
         deadline = time.monotonic() + WAIT
-        while metric(server, "motiond_messages_received_total") == 0:
+        while metric(server, "motiond_messages_received_total") == 0:  # subscribed
             assert time.monotonic() < deadline, "the SUB socket never received"
             producer.send(PROBE)
             server._pump()
+        queued = [encode(b) for b in blocks_of(motions["walk"], "q", 16)[:40]]
+        for raw in queued:  # inproc: in the SUB socket's queue once sent
+            producer.send(raw)
         stop = threading.Event()
 
-        def keep_sending() -> None:
+        def keep_sending() -> None:  # a producer that goes on publishing
             for block in itertools.cycle(blocks_of(motions["walk"], "live", 8)):
                 if stop.is_set():
                     return
@@ -831,14 +859,15 @@ def test_stop_leaves_live_pub_producers_and_ends_the_drain(
 
         sender = threading.Thread(target=keep_sending, daemon=True)
         sender.start()
-        time.sleep(0.1)
         started_at = time.monotonic()
         server.stop()
-        server.run()  # the drain: it must end long before drain_seconds
+        server.run()  # the drain: what was queued, then live input until drain_seconds
         took = time.monotonic() - started_at
         stop.set()
         sender.join(WAIT)
-        assert took < WAIT / 2, took
+        assert server.pipeline is not None
+        assert server.pipeline._streams["q"].next_seq == len(queued)  # every one taken
+        assert took < 1.0 + WAIT / 4, took
     finally:
         server._close()
         producer.close()

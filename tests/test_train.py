@@ -90,8 +90,9 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
     p.write_text('root_joint = "Hips"\nexclude_joints = ["LeftHand", "RightHand"]\n')
     cfg = TrainConfig.from_toml(p)
     assert (cfg.root_joint, cfg.exclude_joints) == ("Hips", ("LeftHand", "RightHand"))
-    with pytest.raises(ConfigError, match="exclude_joints"):
-        TrainConfig(exclude_joints="LeftHand")  # type: ignore[arg-type]
+    for bad in ("LeftHand", 5, None, [""]):
+        with pytest.raises(ConfigError, match="exclude_joints"):
+            TrainConfig(exclude_joints=bad)  # type: ignore[arg-type]
 
 
 def test_a_file_listed_twice_is_refused(cmu_dir: Path, tmp_path: Path) -> None:

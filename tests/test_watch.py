@@ -167,11 +167,11 @@ def test_a_malformed_v1_prediction_is_skipped(xpub, json_lines: bool) -> None:
     good = msgpack.unpackb(prediction("s1", 0)[1])
     lacking = {k: v for k, v in good.items() if k != "distance"}
     binary = {**good, "label": b"walk", "distance": b"\x00"}
-    for payload in (binary,) if json_lines else (lacking, binary):
+    for payload in (lacking, binary):
         sock.send_multipart([b"motion/s1/", msgpack.packb(payload, use_bin_type=True)])
     sock.send_multipart(prediction("s1", 1))
     stats, out, err = finish(thread, result)
-    assert stats.undecodable == (1 if json_lines else 2)
+    assert stats.undecodable == 2
     assert stats.predictions == 1
     assert len(out.splitlines()) == 1
     assert "seq" in out

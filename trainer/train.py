@@ -159,7 +159,9 @@ class TrainConfig:
         if not isinstance(self.root_joint, str) or not self.root_joint:
             raise ConfigError(f"root_joint must be a joint name, got {self.root_joint!r}")
         joints = self.exclude_joints
-        if isinstance(joints, str) or not all(isinstance(j, str) and j for j in joints):
+        if not isinstance(joints, list | tuple) or not all(
+            isinstance(j, str) and j for j in joints
+        ):
             raise ConfigError(f"exclude_joints must be a list of joint names, got {joints!r}")
         object.__setattr__(self, "exclude_joints", tuple(joints))  # a TOML list, kept as tuple
         for name in (
