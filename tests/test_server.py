@@ -585,6 +585,22 @@ def replace_time(block: FrameBlock, offset: float) -> FrameBlock:
     )
 
 
+@contextmanager
+def started(
+    bundle: Path, clock: Callable[[], float] | None = None, **overrides: Any
+) -> Iterator[Server]:
+    """A started server that the test drives itself (no loop thread)."""
+    server = Server(make_config(bundle, http_bind="", **overrides))
+    if clock is not None:
+        server.clock = clock
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+        server._close()
+
+
 def test_a_declaration_inside_a_batch_sets_the_width_of_what_follows(
     tiny_bundle: Path, motions: dict[str, Motion]
 ) -> None:
@@ -593,9 +609,7 @@ def test_a_declaration_inside_a_batch_sets_the_width_of_what_follows(
     golf = motions["golf"]
     full = golf.frames.astype(np.float32)
     model_cols = [golf.channels.index(c) for c in load_model(tiny_bundle).channels]
-    server = Server(make_config(tiny_bundle, http_bind=""))
-    server.start()
-    try:
+    with started(tiny_bundle) as server:
         from motiond.daemon.server import _Batch
 
         batch = _Batch()
@@ -615,9 +629,6 @@ def test_a_declaration_inside_a_batch_sets_the_width_of_what_follows(
         assert server.pipeline is not None
         assert server.pipeline.width("wide") == 62
         assert server.pipeline.width("narrow") == 50
-    finally:
-        server.stop()
-        server._close()
 
 
 def test_a_refused_declaration_is_not_remembered_for_reloads(
@@ -627,9 +638,7 @@ def test_a_refused_declaration_is_not_remembered_for_reloads(
     stream declared before is what a reload re-declares."""
     golf = motions["golf"]
     full = golf.frames.astype(np.float32)
-    server = Server(make_config(tiny_bundle, http_bind=""))
-    server.start()
-    try:
+    with started(tiny_bundle) as server:
         from motiond.daemon.server import _Batch
 
         first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
@@ -657,9 +666,6 @@ def test_a_refused_declaration_is_not_remembered_for_reloads(
         declared = server._declared["s"]
         assert declared.channels == tuple(golf.channels)
         assert declared.rate == 120.0
-    finally:
-        server.stop()
-        server._close()
 
 
 def accept_all(server: Server, messages: list[bytes]) -> None:
@@ -683,18 +689,6 @@ def with_nan(stream: str, seq: int, frames: np.ndarray) -> bytes:
     bad = frames.copy()
     bad[-1, 3] = np.nan
     return msgpack.packb({"v": 1, "stream": stream, "seq": seq, "t": 0.0, "frames": bad.tobytes()})
-
-
-@contextmanager
-def started(bundle: Path, **overrides: Any) -> Iterator[Server]:
-    """A started server that the test drives itself (no loop thread)."""
-    server = Server(make_config(bundle, http_bind="", **overrides))
-    server.start()
-    try:
-        yield server
-    finally:
-        server.stop()
-        server._close()
 
 
 def test_frame_counters_count_the_frames_of_accepted_and_refused_messages(
@@ -899,10 +893,7 @@ def test_declarations_not_claimed_within_the_ttl_after_a_reload_are_dropped(
     golf = motions["golf"]
     full = golf.frames.astype(np.float32)
     clock = [100.0]
-    server = Server(make_config(tiny_bundle, http_bind="", stream_ttl_seconds=5.0))
-    server.clock = lambda: clock[0]
-    server.start()
-    try:
+    with started(tiny_bundle, lambda: clock[0], stream_ttl_seconds=5.0) as server:
         for stream in ("back", "gone"):
             declare = {"channels": list(golf.channels), "rate": 120.0}
             accept_all(server, [encode_ingest(stream, 0, 0.0, full[:1], **declare)])
@@ -918,9 +909,6 @@ def test_declarations_not_claimed_within_the_ttl_after_a_reload_are_dropped(
         assert set(server._declared) == {"back"}
         accept_all(server, [encode_ingest("gone", 1, 1 / 120, full[1:2])])
         assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 1
-    finally:
-        server.stop()
-        server._close()
 
 
 def test_the_watchdog_is_fed_while_serving(
