@@ -103,7 +103,7 @@ def test_a_file_listed_twice_is_refused(cmu_dir: Path, tmp_path: Path) -> None:
 
 
 def test_training_refuses_non_finite_values_and_mixed_units_naming_the_file(
-    cmu_dir: Path,
+    cmu_dir: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])[:3]
     motions = {it.path: load_motion(it.path) for it in items}
@@ -115,6 +115,16 @@ def test_training_refuses_non_finite_values_and_mixed_units_naming_the_file(
     metres = motions[bad].replace(length_unit_m=1.0)
     with pytest.raises(ConfigError, match=rf"mix length units: .* {bad} in 1 m"):
         train(items, QUICK, motions={**motions, bad: metres})
+    # A file that states no unit is taken to share the others' (said in the log).
+    first = items[0].path
+    unit = motions[first].length_unit_m
+    assert unit is not None
+    with caplog.at_level("WARNING", logger="motiond.trainer.train"):
+        trained = train(
+            items, QUICK, motions={**motions, first: motions[first].replace(length_unit_m=None)}
+        )
+    assert "1 of 3 files state no length unit" in caplog.text
+    assert trained.manifest["units"]["length_unit_m"] == unit
 
 
 def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> None:

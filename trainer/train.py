@@ -372,6 +372,15 @@ def _check_training_data(loaded: Mapping[Path, Motion]) -> None:
                 f"{motion.frames[row, col]}; fix or leave out the file"
             )
     units = {p: m.length_unit_m for p, m in loaded.items() if m.length_unit_m is not None}
+    if units and len(units) < len(loaded):
+        unknown = next(p for p, m in loaded.items() if m.length_unit_m is None)
+        logger.warning(
+            "%d of %d files state no length unit (%s, ...): taken to be in %g m like the others",
+            len(loaded) - len(units),
+            len(loaded),
+            unknown,
+            next(iter(units.values())),
+        )
     if units and max(units.values()) > min(units.values()) * (1 + 1e-9):
         small = min(units, key=lambda p: units[p])
         large = max(units, key=lambda p: units[p])
@@ -379,6 +388,12 @@ def _check_training_data(loaded: Mapping[Path, Motion]) -> None:
             f"the files mix length units: {small} in {units[small]:g} m, {large} in "
             f"{units[large]:g} m; convert them to one unit first"
         )
+
+
+def _length_unit(motions: Sequence[Motion]) -> float | None:
+    """The training data's length unit (one, checked), or None when no file states it."""
+    known = [m.length_unit_m for m in motions if m.length_unit_m is not None]
+    return known[0] if known else None
 
 
 def _motion_frames(motion: Motion) -> int:
@@ -493,7 +508,7 @@ def train(
         "units": {
             "angles": "degrees",
             "root_translation": "the training data's length unit",
-            "length_unit_m": ordered[0].length_unit_m,
+            "length_unit_m": _length_unit(ordered),
         },
         "input_frame_rate": input_rate,
         "frame_rate": prep.rate_,
