@@ -715,13 +715,18 @@ def test_frame_counters_count_the_frames_of_accepted_and_refused_messages(
             assert metric(server, "motiond_frames_rejected_total", reason=reason) == frames
 
 
+def golf_declared(motions: dict[str, Motion]) -> tuple[np.ndarray, bytes]:
+    """Golf's frames (all 62 channels), and stream s's first message, which declares them."""
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    return full, encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
+
+
 def test_a_refused_first_message_after_a_reload_keeps_the_declaration(
     tiny_bundle: Path, motions: dict[str, Motion]
 ) -> None:
-    golf = motions["golf"]
-    full = golf.frames.astype(np.float32)
+    full, first = golf_declared(motions)
     with started(tiny_bundle) as server:
-        first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
         accept_all(server, [first])
         reload_now(server)
         # The stream's first message to the new model is refused, then it goes on sending
@@ -764,13 +769,11 @@ def test_a_declaration_after_a_reload_is_what_the_streams_next_messages_get(
 def test_a_rejected_copy_does_not_hide_the_accepted_declaration(
     tiny_bundle: Path, motions: dict[str, Motion]
 ) -> None:
-    golf = motions["golf"]
-    full = golf.frames.astype(np.float32)
+    full, first = golf_declared(motions)
     with started(tiny_bundle) as server:
-        first = encode_ingest("s", 0, 0.0, full[:1], channels=list(golf.channels), rate=120.0)
         accept_all(server, [first, first])  # a retransmission: the copy is out_of_order
         assert metric(server, "motiond_messages_rejected_total", reason="out_of_order") == 1
-        assert server._declared["s"].channels == tuple(golf.channels)
+        assert server._declared["s"].channels == tuple(motions["golf"].channels)
         reload_now(server)
         accept_all(server, [encode_ingest("s", 1, 1 / 120, full[1:2])])
         assert metric(server, "motiond_messages_rejected_total", reason="wrong_size") == 0
