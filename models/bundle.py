@@ -128,7 +128,8 @@ def write_bundle(
             dest.parent.mkdir(parents=True, exist_ok=True)
             _write_durably(dest, data)
         _write_durably(staging / MANIFEST, text.encode("utf-8"))
-        _fsync_dir(staging)
+        for folder, _, _ in os.walk(staging, topdown=False):  # subfolders, then staging
+            _fsync_dir(Path(folder))
         if target.exists():
             old = target.with_name(f".{target.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -191,7 +192,7 @@ class Bundle:
 
     def read_bytes(self, name: str) -> bytes:
         """Contents of one listed file, as verified (a file replaced since is not read)."""
-        self.path(name)
+        self.path(name)  # an unlisted name: the error that lists the bundle's files
         return self.contents[name]
 
 
