@@ -29,11 +29,12 @@ lint: $(BIN)/motiond
 	$(BIN)/ruff format --check .
 
 # mypy cannot follow the editable install's import hook, so it checks a tree of
-# links that has the installed package's shape: motiond/{models,trainer,daemon}.
+# links that has the installed package's shape: motiond/{models,io,trainer,daemon}.
 typecheck: $(BIN)/motiond
 	rm -rf build/typecheck && mkdir -p build/typecheck/motiond
 	ln -s $(CURDIR)/src/motiond/* build/typecheck/motiond/
 	ln -s $(CURDIR)/models build/typecheck/motiond/models
+	ln -s $(CURDIR)/io build/typecheck/motiond/io
 	ln -s $(CURDIR)/trainer build/typecheck/motiond/trainer
 	ln -s $(CURDIR)/daemon build/typecheck/motiond/daemon
 	cd build/typecheck && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p motiond

@@ -53,12 +53,13 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from motiond.data import data_root, read_index  # noqa: E402
+from motiond.data import data_root  # noqa: E402
+from motiond.io.labels import read_index  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.motion import Motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
 from motiond.trainer.folds import Fold, subject_folds  # noqa: E402
-from motiond.trainer.loader import load_motion  # noqa: E402
-from motiond.trainer.metrics import classification_report, file_accuracy  # noqa: E402
+from motiond.trainer.scores import classification_report, file_accuracy  # noqa: E402
 from motiond.trainer.windows import sliding_windows  # noqa: E402
 
 FloatArray = NDArray[np.float64]

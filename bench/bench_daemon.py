@@ -87,7 +87,7 @@ PROBE = b"\xc1 probe"
 
 
 def load_trial(path: str) -> tuple[np.ndarray, list[str]]:
-    from motiond.trainer.loader import load_motion
+    from motiond.io.loader import load_motion
 
     m = load_motion(path)
     assert m.frame_rate == RATE, m.frame_rate
@@ -352,12 +352,12 @@ class Daemon:
 
 def completion_counts(bundle: str, trial: str, n: int) -> dict[int, int]:
     """For each prediction's ``frames``: how many raw frames its stream had sent then."""
-    from motiond.daemon.model import load_model
     from motiond.daemon.pipeline import Pipeline
     from motiond.daemon.protocol import FrameBlock
+    from motiond.models.recogniser import load_recogniser
 
     frames, channels = load_trial(trial)
-    pipeline = Pipeline(load_model(bundle))
+    pipeline = Pipeline(load_recogniser(bundle))
     out = {}
     for j in range(n):
         block = FrameBlock(

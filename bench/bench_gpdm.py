@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from motiond.data import data_root  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.trainer.gpdm import (  # noqa: E402
     GPDM,
     GPDMProblem,
@@ -42,7 +43,6 @@ from motiond.trainer.gpdm import (  # noqa: E402
     objective_terms,
     reference_poses,
 )
-from motiond.trainer.loader import load_motion  # noqa: E402
 
 REFERENCE_SECONDS = 22.0
 REFERENCE_OBJECTIVE = -1423.4

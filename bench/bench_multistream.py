@@ -32,9 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond.data import data_root
+from motiond.io.loader import load_motion
 from motiond.models.multistream import MultiStreamPreprocessor
 from motiond.models.preprocess import Preprocessor
-from motiond.trainer.loader import load_motion
 
 RATE = 120.0
 TRIALS = ["35/35_01", "64/64_01", "05/05_06", "14/14_32", "16/16_15"]

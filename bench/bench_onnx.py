@@ -40,16 +40,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from motiond.data import data_root  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
+from motiond.models.projection import load_session, run_projection  # noqa: E402
 from motiond.trainer.gpdm import GPDM  # noqa: E402
-from motiond.trainer.loader import load_motion  # noqa: E402
-from motiond.trainer.onnx_export import (  # noqa: E402
-    build_projection_graph,
-    load_session,
-    project_reference,
-    run_projection,
-    save_projection,
-)
+from motiond.trainer.onnx_export import build_projection_graph, project_reference, save_projection  # noqa: E402
 
 
 def per_frame_us(fn: Callable[[], object], frames: int, budget: float = 0.5) -> float:

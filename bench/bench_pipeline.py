@@ -9,7 +9,7 @@ producers. For every batch the stages run as in
   resampling 120 -> 40 Hz) over the batch;
 - **project**: one onnxruntime call on the feature frames completed (1 thread);
 - **window**: ``WindowAccumulator.update`` (O(1) prefix sums per frame);
-- **classify**: ``window_features`` + ``PrototypeMatcher.match`` of the windows
+- **classify**: ``window_descriptors`` + ``PrototypeMatcher.match`` of the windows
   completed.
 
 Then the same frames go through ``Pipeline.process`` as a whole (stream
@@ -40,13 +40,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from motiond.daemon.model import Model, load_model  # noqa: E402
 from motiond.daemon.pipeline import Pipeline, PipelineSettings  # noqa: E402
 from motiond.daemon.protocol import FrameBlock  # noqa: E402
 from motiond.data import data_root  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.multistream import MultiStreamPreprocessor  # noqa: E402
-from motiond.models.recognition import WindowAccumulator, window_features  # noqa: E402
-from motiond.trainer.loader import load_motion  # noqa: E402
+from motiond.models.recogniser import Recogniser, load_recogniser  # noqa: E402
+from motiond.models.recognition import WindowAccumulator, window_descriptors  # noqa: E402
 from motiond.trainer.train import TrainConfig, find_labelled, train_bundle  # noqa: E402
 
 CLASSES = ("walk", "run", "jump", "kick", "golf", "karate", "dance", "sit", "climb")
@@ -60,7 +60,7 @@ def quick_bundle(out: Path) -> Path:
     return out
 
 
-def stream_frames(model: Model, n_streams: int, n_frames: int) -> np.ndarray:
+def stream_frames(model: Recogniser, n_streams: int, n_frames: int) -> np.ndarray:
     """(S, T, D) float32: S streams cycling through CMU trials, each looped to T frames."""
     cmu = data_root() / "cmu"
     items = find_labelled(cmu, cmu / "INDEX.tsv", classes=CLASSES)
@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
-        model = load_model(args.model or quick_bundle(Path(tmp) / "bundle"))
+        model = load_recogniser(args.model or quick_bundle(Path(tmp) / "bundle"))
     n_frames = int(args.seconds * 120)
     data = stream_frames(model, args.streams, n_frames)
     s_count = args.streams
@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cost["project"] += t2 - t1
         cost["window"] += t3 - t2
         if rows.size:
-            model.matcher.match(window_features(model.spec, sums))
+            model.matcher.match(window_descriptors(model.spec, sums))
             cost["classify"] += time.perf_counter() - t3
             windows += int(rows.size)
 

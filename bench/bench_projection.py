@@ -65,8 +65,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from motiond.data import data_root, read_index  # noqa: E402
+from motiond.data import data_root  # noqa: E402
 from motiond.errors import ConfigError  # noqa: E402
+from motiond.io.labels import read_index  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.motion import Motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
 from motiond.trainer.gpdm import (  # noqa: E402
@@ -77,7 +79,6 @@ from motiond.trainer.gpdm import (  # noqa: E402
     pose_kernel,
 )
 from motiond.trainer.kernels import sq_dists  # noqa: E402
-from motiond.trainer.loader import load_motion  # noqa: E402
 
 FloatArray = NDArray[np.float64]
 

@@ -43,11 +43,12 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 from motiond.daemon.pipeline import PipelineSettings  # noqa: E402
-from motiond.data import data_root, read_index  # noqa: E402
+from motiond.data import data_root  # noqa: E402
+from motiond.io.labels import read_index  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.trainer.evaluate import evaluate  # noqa: E402
 from motiond.trainer.folds import subject_folds  # noqa: E402
-from motiond.trainer.loader import load_motion  # noqa: E402
-from motiond.trainer.metrics import classification_report, file_accuracy  # noqa: E402
+from motiond.trainer.scores import classification_report, file_accuracy  # noqa: E402
 from motiond.trainer.train import LabelledFile, TrainConfig, find_labelled, train  # noqa: E402
 
 CLASSES = ("walk", "run", "jump", "kick", "golf", "karate", "dance", "sit", "climb")

@@ -56,7 +56,9 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from motiond.data import data_root, read_index  # noqa: E402
+from motiond.data import data_root  # noqa: E402
+from motiond.io.labels import read_index  # noqa: E402
+from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
 from motiond.trainer.classfit import (  # noqa: E402
     DEFAULT_MAX_FRAMES,
@@ -72,7 +74,6 @@ from motiond.trainer.gpdm import (  # noqa: E402
     neg_log_posterior,
     pack_params,
 )
-from motiond.trainer.loader import load_motion  # noqa: E402
 from motiond.trainer.segments import Segment, held_out_masks  # noqa: E402
 
 FloatArray = NDArray[np.float64]

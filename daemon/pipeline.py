@@ -36,7 +36,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond.daemon.events import ErrorEvent, Prediction
-from motiond.daemon.model import Model
 from motiond.daemon.protocol import (
     CHANNELS_MISMATCH,
     OUT_OF_ORDER,
@@ -49,11 +48,12 @@ from motiond.daemon.protocol import (
 )
 from motiond.errors import ConfigError, SpecError
 from motiond.models.multistream import MultiStreamPreprocessor
+from motiond.models.recogniser import Recogniser
 from motiond.models.recognition import (
     UNKNOWN,
     WindowAccumulator,
     WindowSums,
-    window_features,
+    window_descriptors,
     window_invariants,
 )
 from motiond.models.resample import StreamResampler
@@ -186,7 +186,7 @@ class Pipeline:
 
     Parameters
     ----------
-    model : Model
+    model : Recogniser
     settings : PipelineSettings
     clock : callable
         Monotonic seconds (for the idle TTL); injectable for tests.
@@ -194,7 +194,7 @@ class Pipeline:
 
     def __init__(
         self,
-        model: Model,
+        model: Recogniser,
         settings: PipelineSettings | None = None,
         *,
         clock: Callable[[], float] = time.monotonic,
@@ -502,7 +502,7 @@ class Pipeline:
         """Predictions of completed windows (their ``slots`` and stream frame indices ``ends``)."""
         if slots.size == 0:
             return []
-        desc = window_features(self.model.spec, sums)
+        desc = window_descriptors(self.model.spec, sums)
         match = self.model.matcher.match(desc, reject=self.settings.rejection)
         inv = window_invariants(sums)
         stats.windows += int(slots.size)

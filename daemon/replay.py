@@ -94,7 +94,7 @@ class _Stream:
 def _motion(source: str | Path | Motion) -> Motion:
     if isinstance(source, Motion):
         return source
-    from motiond.trainer.loader import load_motion
+    from motiond.io.loader import load_motion
 
     return load_motion(source)
 

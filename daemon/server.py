@@ -53,7 +53,6 @@ from motiond.daemon.config import DaemonConfig, parse_host_port
 from motiond.daemon.events import ErrorEvent, Prediction
 from motiond.daemon.http import HealthServer
 from motiond.daemon.metrics import DaemonMetrics
-from motiond.daemon.model import Model, load_model
 from motiond.daemon.notify import notify, reloading_states, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline, PipelineSettings
 from motiond.daemon.protocol import (
@@ -77,6 +76,7 @@ from motiond.daemon.security import (
     start_authenticator,
 )
 from motiond.errors import BundleError, ConfigError, MotiondError
+from motiond.models.recogniser import Recogniser, load_recogniser
 from motiond.models.recognition import UNKNOWN
 
 __all__ = [
@@ -106,7 +106,7 @@ LOG_INTERVAL: Final = 10.0
 # ---------------------------------------------------------------------- model
 
 
-def pipeline_settings(config: DaemonConfig, model: Model) -> PipelineSettings:
+def pipeline_settings(config: DaemonConfig, model: Recogniser) -> PipelineSettings:
     """The :class:`PipelineSettings` of ``config`` (seconds -> frames at ``model.rate``)."""
     window = hop = None
     if config.window_seconds is not None:
@@ -128,7 +128,7 @@ def pipeline_settings(config: DaemonConfig, model: Model) -> PipelineSettings:
     )
 
 
-def smoke_test(model: Model, settings: PipelineSettings) -> None:
+def smoke_test(model: Recogniser, settings: PipelineSettings) -> None:
     """Classify a window and a hop of zero frames on a scratch pipeline.
 
     Raises
@@ -156,7 +156,7 @@ def smoke_test(model: Model, settings: PipelineSettings) -> None:
 
 def build_pipeline(
     config: DaemonConfig, *, clock: Callable[[], float] = time.monotonic
-) -> tuple[Model, Pipeline]:
+) -> tuple[Recogniser, Pipeline]:
     """Load ``config.model``, smoke-test it and build the serving pipeline.
 
     Raises
@@ -165,7 +165,7 @@ def build_pipeline(
         A broken bundle, or settings that do not fit it (a window of another
         length than the bundle's).
     """
-    model = load_model(config.model, intra_op_threads=config.intra_op_threads)
+    model = load_recogniser(config.model, intra_op_threads=config.intra_op_threads)
     settings = pipeline_settings(config, model)
     pipeline = Pipeline(model, settings, clock=clock)
     smoke_test(model, settings)
@@ -303,7 +303,7 @@ class Server:
         self.session = new_session_id()
         self.clock: Callable[[], float] = time.monotonic
         self.health: HealthServer | None = HealthServer(self.registry) if config.http_bind else None
-        self.model: Model | None = None
+        self.model: Recogniser | None = None
         self.pipeline: Pipeline | None = None
         #: The endpoints the PULL socket bound (resolved ``*`` ports), and the PUB one.
         self.ingest_endpoints: list[str] = []
@@ -315,7 +315,7 @@ class Server:
         self._hurry = threading.Event()  # a second stop signal: skip the drain
         self._reload_requested = threading.Event()
         self._reload_thread: threading.Thread | None = None
-        self._reload_result: tuple[Model | None, Pipeline | None, list[str]] | None = None
+        self._reload_result: tuple[Recogniser | None, Pipeline | None, list[str]] | None = None
         self._started = False
         self._serving = False  # started completely
         self._closed = False
@@ -473,7 +473,7 @@ class Server:
         assert isinstance(endpoint_bound, bytes)
         return endpoint_bound.decode()
 
-    def _set_model_metrics(self, model: Model) -> None:
+    def _set_model_metrics(self, model: Recogniser) -> None:
         info = model.info()
         self.metrics.set_model(
             info["name"], info["version"], info["sha256"], (*model.classes, UNKNOWN)

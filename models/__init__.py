@@ -1,6 +1,7 @@
 """What a trained motiond model is; shared by the trainer and the daemon.
 
-Pure numpy/scipy: no sockets, no onnxruntime, no metrics.
+numpy, scipy (imported lazily, by the batch paths only) and onnxruntime (to
+read and run the projection graph): no sockets, no metrics, no training.
 """
 
 from motiond.models.distances import distance_matrix, max_normalize, nearest_other

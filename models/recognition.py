@@ -21,7 +21,7 @@ the window's segments about the origin (layout
 :data:`~motiond.models.invariants.SUM_NAMES`) and the sum of its points.
 :func:`window_sums` computes them for whole curves (the trainer),
 :class:`WindowAccumulator` for many streams frame by frame with
-O(1) work per frame (the daemon); both feed :func:`window_features`, so batch
+O(1) work per frame (the daemon); both feed :func:`window_descriptors`, so batch
 and streaming descriptors are the same numbers up to rounding. Sums are taken
 about the latent origin: latent coordinates of a model are O(1) around it
 (the training latents are centred). The central moments then cancel about
@@ -67,13 +67,13 @@ __all__ = [
     "BLOCKS",
     "SCALES",
     "UNKNOWN",
-    "FeatureSpec",
+    "DescriptorSpec",
     "Match",
     "PrototypeMatcher",
     "WindowAccumulator",
     "WindowSums",
     "occurrence_rank",
-    "window_features",
+    "window_descriptors",
     "window_sums",
 ]
 
@@ -99,7 +99,7 @@ def _check_positive(name: str, value: object, minimum: int) -> int:
 
 
 @dataclass(frozen=True)
-class FeatureSpec:
+class DescriptorSpec:
     """How a window is described.
 
     Parameters
@@ -152,7 +152,7 @@ class FeatureSpec:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> FeatureSpec:
+    def from_dict(cls, data: Mapping[str, Any]) -> DescriptorSpec:
         """Inverse of :meth:`to_dict`."""
         try:
             return cls(
@@ -236,12 +236,12 @@ def _log(values: FloatArray) -> FloatArray:
     return out
 
 
-def window_features(spec: FeatureSpec, sums: WindowSums) -> FloatArray:
+def window_descriptors(spec: DescriptorSpec, sums: WindowSums) -> FloatArray:
     """Descriptors of windows from their sums.
 
     Parameters
     ----------
-    spec : FeatureSpec
+    spec : DescriptorSpec
     sums : WindowSums
         B windows in L spaces.
 

@@ -16,7 +16,6 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import sparse
 
 from motiond.errors import SpecError
 
@@ -100,6 +99,8 @@ def resample(frames: FloatArray, rate_in: float, rate_out: float) -> FloatArray:
         ``T' = floor((T - 1) * rate_out / rate_in) + 1`` frames; the input
         itself when the rates are equal.
     """
+    from scipy import sparse  # batch only: the streaming resampler needs no scipy
+
     frames = np.asarray(frames, dtype=np.float64)
     _check_rates(rate_in, rate_out)
     if rate_in == rate_out or frames.shape[0] == 0:

@@ -15,11 +15,14 @@ import warnings
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from motiond.errors import SpecError
 
 FloatArray = NDArray[np.float64]
+
+# scipy is imported inside the functions that use it: the daemon's per-frame
+# path has closed forms of these (models/multistream.py) and never calls them,
+# so ``motiond serve`` starts without loading scipy.
 
 #: Intrinsic axis sequence (up, a, b) of the heading decomposition for each up axis.
 HEADING_SEQUENCES = {"y": "YXZ", "z": "ZYX", "x": "XZY"}
@@ -50,6 +53,8 @@ def euler_to_matrix(angles_deg: FloatArray, order: str) -> FloatArray:
     -------
     (T, 3, 3) float array
     """
+    from scipy.spatial.transform import Rotation
+
     angles = np.asarray(angles_deg, dtype=np.float64).reshape(-1, 3)
     # scipy's lower-case sequences are extrinsic, exactly this convention.
     matrices: FloatArray = Rotation.from_euler(
@@ -60,6 +65,8 @@ def euler_to_matrix(angles_deg: FloatArray, order: str) -> FloatArray:
 
 def matrix_to_euler(matrices: FloatArray, order: str) -> FloatArray:
     """Inverse of :func:`euler_to_matrix`: (T, 3, 3) -> (T, 3) degrees."""
+    from scipy.spatial.transform import Rotation
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: scipy picks one solution
         angles: FloatArray = Rotation.from_matrix(matrices).as_euler(
@@ -88,6 +95,8 @@ def split_heading(matrices: FloatArray, up_axis: str = "y") -> tuple[FloatArray,
         the vertical axis changes ``heading`` only. They are singular only
         where the body's last axis (``z`` for CMU) points straight up or down.
     """
+    from scipy.spatial.transform import Rotation
+
     try:
         sequence = HEADING_SEQUENCES[up_axis]
     except KeyError:

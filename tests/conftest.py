@@ -9,7 +9,8 @@ from typing import Any
 import pytest
 import zmq
 
-from motiond.data import DATA_ENV, IndexRow, data_root, read_index
+from motiond.data import DATA_ENV, data_root
+from motiond.io.labels import IndexRow, read_index
 
 
 @pytest.fixture(scope="session")

@@ -22,13 +22,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond import __version__
-from motiond.data import read_index
 from motiond.errors import ConfigError
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
 from motiond.models.distances import distance_matrix, max_normalize, nearest_other
 from motiond.models.invariants import curve_invariants
 from motiond.models.preprocess import Preprocessor
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.loader import load_motion
 from motiond.trainer.parallel import run_parallel
 from motiond.trainer.pca import PCALatent
 
@@ -195,7 +195,7 @@ def describe(
     Parameters
     ----------
     paths : sequence of N paths
-        Motion files of any supported type (see ``motiond.trainer.loader``).
+        Motion files of any supported type (see ``motiond.io.loader``).
     labels : mapping path -> label, optional
         Class labels by resolved path, shown and used to check the paper's
         claim that each motion's nearest other is of its own class.

@@ -28,14 +28,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from motiond.daemon.events import Prediction
-from motiond.daemon.model import Model
 from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import FrameBlock
 from motiond.errors import MotiondError, SpecError
+from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
+from motiond.models.recogniser import Recogniser
 from motiond.models.recognition import UNKNOWN
-from motiond.trainer.loader import load_motion
-from motiond.trainer.metrics import Report, classification_report, file_accuracy, majority_vote
+from motiond.trainer.scores import Report, classification_report, file_accuracy, majority_vote
 from motiond.trainer.train import LabelledFile
 
 __all__ = ["EVALUATION_FORMAT", "EVALUATION_VERSION", "Evaluation", "evaluate"]
@@ -149,7 +149,7 @@ def _stream_frames(motion: Motion) -> tuple[NDArray[np.float32], tuple[str, ...]
     return np.ascontiguousarray(motion.frames, dtype=np.float32), tuple(motion.channels)
 
 
-def _check_scorable(model: Model, path: Path, motion: Motion) -> None:
+def _check_scorable(model: Recogniser, path: Path, motion: Motion) -> None:
     """Refuse a file whose conventions the bundle was not trained with, naming it.
 
     The pipeline takes channels by name only; a file of another root rotation
@@ -170,7 +170,7 @@ def _check_scorable(model: Model, path: Path, motion: Motion) -> None:
 
 
 def evaluate(
-    model: Model,
+    model: Recogniser,
     items: Sequence[LabelledFile],
     *,
     settings: PipelineSettings | None = None,
@@ -180,7 +180,7 @@ def evaluate(
 
     Parameters
     ----------
-    model : Model
+    model : Recogniser
     items : sequence of LabelledFile
     settings : PipelineSettings, optional
         Default: the bundle's window, hop and smoothing, rejection on, and

@@ -47,8 +47,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from motiond.data import IndexRow
 from motiond.errors import ConfigError
+from motiond.io.labels import IndexRow
 
 __all__ = ["Fold", "FoldKind", "subject_folds"]
 
@@ -94,7 +94,7 @@ def subject_folds(rows: Iterable[IndexRow], *, classes: Sequence[str] | None = N
     Parameters
     ----------
     rows : iterable of IndexRow
-        A labels table (:func:`motiond.data.read_index`); ``skeleton`` rows are
+        A labels table (:func:`motiond.io.labels.read_index`); ``skeleton`` rows are
         ignored. Every motion row needs a subject.
     classes : sequence of str, optional
         Classes to use (default: every label in the table). Rows of other

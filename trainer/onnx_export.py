@@ -54,42 +54,34 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 from numpy.typing import ArrayLike, NDArray
 from onnx import TensorProto, helper, numpy_helper
 
-from motiond.errors import BundleError, NotFittedError, SpecError
+from motiond.errors import NotFittedError, SpecError
 from motiond.models.preprocess import Preprocessor
+from motiond.models.projection import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    INPUT_NAME,
+    METADATA_PREFIX,
+    OUTPUT_NAME,
+)
 from motiond.trainer.gpdm import GPDM
 
 FloatArray = NDArray[np.float64]
 
 __all__ = [
     "DEFAULT_OPSET",
-    "FORMAT_NAME",
-    "FORMAT_VERSION",
-    "INPUT_NAME",
-    "OUTPUT_NAME",
     "build_projection_graph",
-    "load_session",
     "project_reference",
-    "run_projection",
     "save_projection",
-    "session_metadata",
 ]
 
 #: ONNX opset of the exported graph (onnxruntime >= 1.14 runs it).
 DEFAULT_OPSET = 18
-FORMAT_NAME = "motiond-projection"
-#: Version of the graph layout and metadata described in the module docstring.
-FORMAT_VERSION = 1
-INPUT_NAME = "features"
-OUTPUT_NAME = "latents"
-_META = "motiond."
 
 
 def _f32(name: str, value: ArrayLike) -> TensorProto:
@@ -237,7 +229,7 @@ def build_projection_graph(
         "centres": json.dumps(sizes),
         "input": "features before centring and scaling: PreprocessStream(normalize=False) output",
     }
-    helper.set_model_props(model, {_META + k: v for k, v in meta.items()})
+    helper.set_model_props(model, {METADATA_PREFIX + k: v for k, v in meta.items()})
     onnx.checker.check_model(model, full_check=True)
     return model
 
@@ -270,100 +262,3 @@ def save_projection(path: str | Path, model: onnx.ModelProto) -> Path:
     p = Path(path)
     onnx.save_model(model, str(p))
     return p
-
-
-def load_session(path: str | Path | bytes, *, intra_op_threads: int = 1) -> ort.InferenceSession:
-    """An onnxruntime session for an exported projection, set up for the daemon.
-
-    Sequential execution, one inter-op thread, ``intra_op_threads`` intra-op
-    threads (default 1) and no spinning: the daemon runs many small calls
-    beside its own threads, and spinning workers would burn the cores they
-    wait on.
-
-    Parameters
-    ----------
-    path : str, Path or bytes
-        The graph's file, or its serialised bytes.
-    intra_op_threads : int
-
-    Returns
-    -------
-    onnxruntime.InferenceSession
-
-    Raises
-    ------
-    BundleError
-        The file is missing, not an ONNX model onnxruntime accepts, or not a
-        motiond projection of format :data:`FORMAT_VERSION`.
-    """
-    source: str | bytes = path if isinstance(path, bytes) else str(path)
-    p = Path("<bytes>") if isinstance(path, bytes) else Path(path)
-    if not isinstance(path, bytes) and not p.is_file():
-        raise BundleError(
-            f"{p}: projection graph not found; expected the projection.onnx that "
-            "trainer.onnx_export.save_projection writes; re-export the bundle"
-        )
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = intra_op_threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    try:
-        session = ort.InferenceSession(
-            source, sess_options=opts, providers=["CPUExecutionProvider"]
-        )
-    except Exception as exc:  # onnxruntime raises its own untyped pybind errors
-        raise BundleError(
-            f"{p}: onnxruntime cannot load it as a model ({exc}); re-export it"
-        ) from exc
-    meta = session.get_modelmeta().custom_metadata_map
-    fmt, version = meta.get(_META + "format"), meta.get(_META + "format_version")
-    if fmt != FORMAT_NAME or version != str(FORMAT_VERSION):
-        raise BundleError(
-            f"{p}: expected a {FORMAT_NAME} graph of format version {FORMAT_VERSION}, got "
-            f"format {fmt!r} version {version!r}; re-export it with this motiond"
-        )
-    return session
-
-
-def session_metadata(session: ort.InferenceSession) -> dict[str, Any]:
-    """The motiond metadata of a loaded projection, decoded (class order, feature names, ...)."""
-    meta = session.get_modelmeta().custom_metadata_map
-    return {
-        "format_version": int(meta[_META + "format_version"]),
-        "class_order": json.loads(meta[_META + "class_order"]),
-        "feature_names": json.loads(meta[_META + "feature_names"]),
-        "latent_dims": int(meta[_META + "latent_dims"]),
-        "centres": json.loads(meta[_META + "centres"]),
-    }
-
-
-def run_projection(session: ort.InferenceSession, features: ArrayLike) -> NDArray[np.float32]:
-    """Run a loaded projection on a batch of frames.
-
-    Parameters
-    ----------
-    session : onnxruntime.InferenceSession
-        From :func:`load_session`.
-    features : (N, F) float array
-        Unnormalised features (cast to float32 here).
-
-    Returns
-    -------
-    (N, C, Q) float32 array
-
-    Raises
-    ------
-    SpecError
-        ``features`` is not (N, F) with the graph's F.
-    """
-    x = np.ascontiguousarray(features, dtype=np.float32)
-    f = session.get_inputs()[0].shape[1]
-    if x.ndim != 2 or x.shape[1] != f:
-        raise SpecError(
-            f"the projection takes (N, {f}) feature frames (the Preprocessor's features, "
-            f"unnormalised), got an array of shape {x.shape}; pass one frame as frame[None, :]"
-        )
-    out: NDArray[np.float32] = session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
-    return out

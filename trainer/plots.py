@@ -67,7 +67,7 @@ def plot_description(desc: Description, out_dir: str | Path) -> list[Path]:
 
 
 def plot_confusion(report: Any, out_dir: str | Path) -> Path:
-    """``evaluate --plot``: the confusion matrix of a :class:`~motiond.trainer.metrics.Report`.
+    """``evaluate --plot``: the confusion matrix of a :class:`~motiond.trainer.scores.Report`.
 
     Rows are true classes, columns predictions (the last one ``unknown``);
     cells show counts, shaded by the row's fraction (recall on the diagonal).

@@ -15,7 +15,7 @@ Steps (docs/bundle.md describes the result file by file):
 5. **Prototypes**: every training trial is projected *through the exported
    graph* (the daemon's own path) and cut into windows of ``window_seconds``
    every ``prototype_hop_seconds``, each described by
-   :func:`~motiond.models.recognition.window_features`.
+   :func:`~motiond.models.recognition.window_descriptors`.
 6. **Matching**: :class:`~motiond.models.recognition.PrototypeMatcher` with
    per-class rejection thresholds calibrated on the training windows.
 
@@ -45,25 +45,31 @@ from typing import Any
 import numpy as np
 
 from motiond import __version__
-from motiond.daemon.model import (
+from motiond.errors import ConfigError
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
+from motiond.models.bundle import arrays_to_npz, write_bundle
+from motiond.models.motion import Motion
+from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
+from motiond.models.projection import load_session, run_projection
+from motiond.models.recogniser import (
     MANIFEST_KIND,
     PREPROCESS_FILE,
     PROJECTION_FILE,
     PROTOTYPES_FILE,
-    Model,
-    model_from_files,
+    Recogniser,
+    recogniser_from_files,
 )
-from motiond.data import read_index
-from motiond.errors import ConfigError
-from motiond.models.bundle import arrays_to_npz, write_bundle
-from motiond.models.motion import Motion
-from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
-from motiond.models.recognition import FeatureSpec, PrototypeMatcher, window_features, window_sums
+from motiond.models.recognition import (
+    DescriptorSpec,
+    PrototypeMatcher,
+    window_descriptors,
+    window_sums,
+)
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.loader import load_motion
-from motiond.trainer.onnx_export import build_projection_graph, load_session, run_projection
+from motiond.trainer.onnx_export import build_projection_graph
 
 __all__ = [
     "MODES",
@@ -213,11 +219,13 @@ class TrainConfig:
         """The prototype hop in frames at ``rate`` (>= 1)."""
         return max(1, round(self.prototype_hop_seconds * self.rate))
 
-    def feature_spec(self) -> FeatureSpec:
+    def descriptor_spec(self) -> DescriptorSpec:
         """The descriptor of this mode."""
         if self.mode == "paper":
-            return FeatureSpec(self.window_frames, self.hop_frames, ("invariants",), "raw")
-        return FeatureSpec(self.window_frames, self.hop_frames, ("invariants", "centroid"), "log")
+            return DescriptorSpec(self.window_frames, self.hop_frames, ("invariants",), "raw")
+        return DescriptorSpec(
+            self.window_frames, self.hop_frames, ("invariants", "centroid"), "log"
+        )
 
     @property
     def normalization(self) -> str:
@@ -332,7 +340,7 @@ class TrainedBundle:
         The bundle's files besides the manifest.
     manifest : dict
         The manifest fields (the writer adds format, version, files, created).
-    model : Model
+    model : Recogniser
         The in-memory model built from exactly these bytes.
     class_models : dict of space -> GPDM
     seconds : float
@@ -341,7 +349,7 @@ class TrainedBundle:
 
     files: dict[str, bytes]
     manifest: dict[str, Any]
-    model: Model
+    model: Recogniser
     class_models: dict[str, GPDM] = field(repr=False)
     seconds: float = 0.0
 
@@ -489,7 +497,7 @@ def train(
         models, reductions = _reduce(models, prep, feats, cfg.projection_centres)
     graph = build_projection_graph(prep, models).SerializeToString()
 
-    spec = cfg.feature_spec()
+    spec = cfg.descriptor_spec()
     files = {
         PROJECTION_FILE: graph,
         PREPROCESS_FILE: json.dumps(prep.to_dict(), indent=1).encode("utf-8"),
@@ -539,7 +547,7 @@ def train(
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it.path)
             continue
-        rows.append(window_features(spec, sums))
+        rows.append(window_descriptors(spec, sums))
         labels += [it.label] * sums.moments.shape[0]
         groups += [str(it.path)] * sums.moments.shape[0]
     if not rows:
@@ -562,7 +570,7 @@ def train(
         }
         for c in classes
     }
-    model = model_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
+    model = recogniser_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
     return TrainedBundle(files, manifest, model, models, time.perf_counter() - t_start)
 
 

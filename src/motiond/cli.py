@@ -100,10 +100,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_inspect(args: argparse.Namespace) -> int:
     import json
 
-    from motiond.daemon.model import load_model
+    from motiond.models.recogniser import load_recogniser
     from motiond.trainer.train import format_manifest
 
-    model = load_model(args.bundle)
+    model = load_recogniser(args.bundle)
     if args.json:
         print(json.dumps(model.manifest, indent=1))
     else:
@@ -117,12 +117,12 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from motiond.daemon.model import load_model
     from motiond.daemon.pipeline import PipelineSettings
+    from motiond.models.recogniser import load_recogniser
     from motiond.trainer.evaluate import evaluate
     from motiond.trainer.train import find_labelled
 
-    model = load_model(args.model)
+    model = load_recogniser(args.model)
     items = find_labelled(args.data, args.labels, classes=_split_classes(args.classes))
     settings = PipelineSettings(
         max_streams=len(items) + 1, rejection=not args.no_rejection, smoothing=args.smoothing

@@ -2,16 +2,13 @@
 
 The data never ships with motiond; ``MOTIOND_DATA`` names the folder that
 holds ``cmu/`` (default: ``../shared/data`` relative to the working directory).
+The labels table those folders carry is read by :mod:`motiond.io.labels`.
 """
 
 from __future__ import annotations
 
-import csv
 import os
-from dataclasses import dataclass
 from pathlib import Path
-
-from motiond.errors import ConfigError
 
 DATA_ENV = "MOTIOND_DATA"
 
@@ -19,57 +16,3 @@ DATA_ENV = "MOTIOND_DATA"
 def data_root() -> Path:
     """The data folder: ``$MOTIOND_DATA`` or ``../shared/data``."""
     return Path(os.environ.get(DATA_ENV, "../shared/data")).expanduser().resolve()
-
-
-@dataclass(frozen=True)
-class IndexRow:
-    """One row of a labels table (``file``, ``label`` and whatever else it has)."""
-
-    file: str
-    label: str
-    subject: str
-    frames: int | None
-    fields: dict[str, str]
-
-
-def read_index(path: str | Path) -> list[IndexRow]:
-    """Read a tab-separated labels table with at least ``file`` and ``label`` columns.
-
-    ``INDEX.tsv`` of the CMU sample is such a table; rows labelled
-    ``skeleton`` name ASF files. Extra columns are kept in ``fields``. UTF-8,
-    with or without a byte-order mark; blank lines are skipped, and ``file``
-    and ``label`` (stripped of spaces) must be set in every other row.
-
-    Raises
-    ------
-    ConfigError
-        A missing column, or a row without its file or label (naming the line).
-    """
-    path = Path(path)
-    with path.open(newline="", encoding="utf-8-sig") as fh:
-        reader = csv.DictReader(fh, delimiter="\t")
-        missing = {"file", "label"} - set(reader.fieldnames or ())
-        if missing:
-            raise ConfigError(
-                f"{path}: a labels table needs the columns 'file' and 'label'; "
-                f"missing {sorted(missing)} (has {reader.fieldnames})"
-            )
-        rows = []
-        for rec in reader:
-            file, label = (str(rec.get(k) or "").strip() for k in ("file", "label"))
-            if not file or not label:
-                raise ConfigError(
-                    f"{path}:{reader.line_num}: a row needs a file and a label, got "
-                    f"file={file!r} label={label!r}; fill them in or delete the row"
-                )
-            frames = rec.get("frames", "")
-            rows.append(
-                IndexRow(
-                    file=file,
-                    label=label,
-                    subject=rec.get("subject", "") or "",
-                    frames=int(frames) if frames and frames.isdigit() else None,
-                    fields=dict(rec),
-                )
-            )
-    return rows

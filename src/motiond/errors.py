@@ -34,7 +34,13 @@ class MocapFormatError(MotiondError, ValueError):
 
 
 class SpecError(MotiondError, ValueError):
-    """A preprocessing spec is inconsistent or does not fit the motion given to it."""
+    """An argument is of the wrong type, shape or range, or does not fit the object given it.
+
+    The general "bad argument" error of the library API (a preprocessing spec
+    that does not fit a motion, a window shorter than two frames, an array of
+    the wrong shape). Settings read from files, flags or the environment raise
+    :class:`ConfigError` instead; bytes from the wire raise :class:`FrameError`.
+    """
 
 
 class NotFittedError(MotiondError, RuntimeError):

@@ -1,0 +1,490 @@
+"""The socket-free streaming pipeline: streaming equals batch, isolation of streams, bad input."""
+
+from __future__ import annotations
+
+import itertools
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from motiond.daemon.events import Prediction
+from motiond.daemon.pipeline import Pipeline, PipelineSettings, _Stream
+from motiond.daemon.protocol import (
+    CHANNELS_MISMATCH,
+    OUT_OF_ORDER,
+    RATE_UNSUPPORTED,
+    TOO_MANY_STREAMS,
+    WRONG_SHARD,
+    FrameBlock,
+    shard_of,
+)
+from motiond.errors import ConfigError
+from motiond.io.loader import load_motion
+from motiond.models.motion import Motion
+from motiond.models.recogniser import Recogniser, load_recogniser
+from motiond.models.recognition import window_descriptors, window_sums
+
+pytestmark = pytest.mark.data
+
+#: The window's own label: batch comparisons need it (the bundle smooths by default).
+UNSMOOTHED = PipelineSettings(smoothing=1)
+
+
+@pytest.fixture(scope="module")
+def model(tiny_bundle: Path) -> Recogniser:
+    return load_recogniser(tiny_bundle)
+
+
+@pytest.fixture(scope="module")
+def motions(tiny_held_out: list[tuple[Path, str]]) -> dict[str, Motion]:
+    return {label: load_motion(path) for path, label in tiny_held_out}
+
+
+def _model_frames(model: Recogniser, motion: Motion) -> np.ndarray:
+    cols = [motion.channels.index(c) for c in model.channels]
+    return motion.frames[:, cols].astype(np.float32)
+
+
+def _feed(pipe: Pipeline, stream: str, frames: np.ndarray, chunk: int = 1, **declare: object):
+    """Send frames in chunks; return the predictions (the stream is flushed at its end)."""
+    out = []
+    for seq, i in enumerate(range(0, len(frames), chunk)):
+        extra = declare if seq == 0 else {}
+        block = FrameBlock(
+            stream,
+            seq,
+            i / 120.0,
+            frames[i : i + chunk],
+            extra.get("channels"),  # type: ignore[arg-type]
+            extra.get("rate"),  # type: ignore[arg-type]
+        )
+        preds, errors, _ = pipe.process([block])
+        assert errors == []
+        out += preds
+    tail, _ = pipe.flush(stream)
+    return out + tail
+
+
+def test_streaming_equals_batch_descriptors(model: Recogniser, motions: dict[str, Motion]) -> None:
+    motion = motions["walk"]
+    preds = _feed(Pipeline(model, UNSMOOTHED), "s", _model_frames(model, motion))
+    # The batch path: the whole file's features, projected at once, windows from prefix sums.
+    feats = model.preprocessor.features(motion)
+    sums = window_sums(model.project(feats), model.spec.window, model.spec.hop)
+    match = model.matcher.match(window_descriptors(model.spec, sums))
+    assert len(preds) == len(match.labels) > 5
+    assert [p.label for p in preds] == match.labels
+    dist = [p.distance for p in preds]
+    np.testing.assert_allclose(
+        dist, match.distances[np.arange(len(dist)), match.nearest], rtol=1e-4
+    )
+    assert [p.seq for p in preds] == list(range(len(preds)))
+    # Window j ends at preprocessed frame W-1 + j*hop, i.e. at (W-1 + j*hop)/40 s.
+    np.testing.assert_allclose(
+        [p.time_end for p in preds], (39 + 10 * np.arange(len(preds))) / 40.0, atol=1e-9
+    )
+    assert all(p.time_end - p.time_start == pytest.approx(39 / 40.0) for p in preds)
+
+
+def test_chunking_and_interleaving_do_not_change_a_stream(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    alone = _feed(Pipeline(model), "w", walk)
+    chunked = _feed(Pipeline(model), "w", walk, chunk=32)
+    assert [p.label for p in chunked] == [p.label for p in alone]
+    np.testing.assert_allclose(
+        [p.distance for p in chunked], [p.distance for p in alone], rtol=1e-5
+    )
+    # Interleaved with two other streams, one frame of each per call.
+    pipe = Pipeline(model)
+    others = {k: _model_frames(model, m) for k, m in motions.items() if k != "walk"}
+    got = []
+    for t in range(len(walk)):
+        blocks = [FrameBlock("w", t, t / 120, walk[t : t + 1], None, None)]
+        blocks += [
+            FrameBlock(k, t, t / 120, f[t : t + 1], None, None)
+            for k, f in others.items()
+            if t < len(f)
+        ]
+        preds, errors, _ = pipe.process(blocks)
+        assert errors == []
+        got += [p for p in preds if p.stream == "w"]
+    got += pipe.flush("w")[0]
+    assert [p.label for p in got] == [p.label for p in alone]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in alone], rtol=1e-5)
+
+
+def test_declared_channels_are_mapped(model: Recogniser, motions: dict[str, Motion]) -> None:
+    motion = motions["golf"]
+    ref = _feed(Pipeline(model), "g", _model_frames(model, motion))
+    full = motion.frames.astype(np.float32)  # all 62 channels in file order
+    got = _feed(Pipeline(model), "g", full, channels=tuple(motion.channels), rate=120.0)
+    assert [p.label for p in got] == [p.label for p in ref]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in ref], rtol=1e-5)
+
+
+def test_streams_of_different_channel_layouts_in_one_call(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    golf = motions["golf"]
+    ref = _feed(Pipeline(model), "ref", _model_frames(model, golf))
+    full = golf.frames.astype(np.float32)
+    order = np.random.default_rng(0).permutation(len(golf.channels))
+    layouts = {
+        "model": (_model_frames(model, golf), None),
+        "file": (full, tuple(golf.channels)),
+        "file-too": (full, tuple(golf.channels)),
+        "shuffled": (full[:, order], tuple(golf.channels[i] for i in order)),
+    }
+    pipe = Pipeline(model)
+    got: dict[str, list] = {k: [] for k in layouts}
+    for t in range(0, len(full), 3):
+        blocks = [
+            FrameBlock(k, t // 3, t / 120, f[t : t + 3], ch if t == 0 else None, None)
+            for k, (f, ch) in layouts.items()
+        ]
+        preds, errors, _ = pipe.process(blocks)
+        assert errors == []
+        for p in preds:
+            got[p.stream].append(p)
+    for k in layouts:
+        got[k] += pipe.flush(k)[0]
+        assert [p.label for p in got[k]] == [p.label for p in ref], k
+        np.testing.assert_allclose(
+            [p.distance for p in got[k]], [p.distance for p in ref], rtol=1e-5
+        )
+
+
+def test_bad_blocks_are_rejected_without_touching_any_stream(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    sit = _model_frames(model, motions["sit"])
+    clean = _feed(Pipeline(model), "s", sit)
+    pipe = Pipeline(model, PipelineSettings(max_streams=1))
+    got, reasons = [], []
+    for t in range(len(sit)):
+        blocks = [FrameBlock("s", t, t / 120, sit[t : t + 1], None, None)]
+        if t == 50:
+            blocks.append(FrameBlock("s", t, t / 120, sit[:1] * 0, None, None))  # duplicate seq
+            blocks.append(FrameBlock("s", 3, 0.0, sit[:1], None, None))  # old seq
+            blocks.append(FrameBlock("other", 0, 0.0, sit[:1], None, None))  # beyond max_streams
+        preds, errors, _stats = pipe.process(blocks)
+        reasons += [e.reason for e in errors]
+        got += preds
+    got += pipe.flush("s")[0]
+    assert reasons == [OUT_OF_ORDER, OUT_OF_ORDER, TOO_MANY_STREAMS]
+    assert [p.label for p in got] == [p.label for p in clean]
+    assert [p.distance for p in got] == [p.distance for p in clean]
+
+
+def test_a_shard_takes_only_its_own_streams(model: Recogniser, motions: dict[str, Motion]) -> None:
+    sit = _model_frames(model, motions["sit"])
+    ids = [f"cam{i}" for i in range(12)]
+    home = {s: shard_of(s, 3) for s in ids}
+    assert set(home.values()) == {0, 1, 2}  # the ids cover every shard
+    pipe = Pipeline(model, PipelineSettings(shard_index=1, shard_count=3))
+    _, errors, stats = pipe.process([FrameBlock(s, 0, 0.0, sit[:1], None, None) for s in ids])
+    assert sorted(pipe.stream_ids()) == sorted(s for s in ids if home[s] == 1)
+    assert [e.stream for e in errors] == [s for s in ids if home[s] != 1]
+    assert {e.reason for e in errors} == {WRONG_SHARD}
+    assert stats.rejected[WRONG_SHARD] == len(errors)
+    wrong = next(e for e in errors if home[e.stream] == 2)
+    assert "belongs to shard 2 of 3" in wrong.detail
+    # A stream of this shard is unaffected by the refused ones beside it.
+    alone = _feed(Pipeline(model), "cam-own", sit)
+    own = next(s for s in ids if home[s] == 1)
+    mixed = Pipeline(model, PipelineSettings(shard_index=1, shard_count=3))
+    others = [s for s in ids if home[s] != 1]
+    got = []
+    for t in range(len(sit)):
+        blocks = [FrameBlock(own, t, t / 120, sit[t : t + 1], None, None)]
+        blocks += [FrameBlock(o, t, t / 120, sit[t : t + 1], None, None) for o in others[:2]]
+        preds, errors, _ = mixed.process(blocks)
+        assert [e.reason for e in errors] == [WRONG_SHARD, WRONG_SHARD]
+        got += preds
+    got += mixed.flush(own)[0]
+    assert [(p.label, p.distance) for p in got] == [(p.label, p.distance) for p in alone]
+
+
+def test_shard_settings_are_checked() -> None:
+    for index, count in ((1, 1), (-1, 2), (0, 0)):
+        with pytest.raises(ConfigError, match="shard_index"):
+            PipelineSettings(shard_index=index, shard_count=count)
+
+
+def test_channel_and_rate_errors(model: Recogniser) -> None:
+    pipe = Pipeline(model)
+    names = ("a",) * 3
+    _, errors, _ = pipe.process(
+        [FrameBlock("x", 0, 0.0, np.zeros((1, 3), np.float32), names, None)]
+    )
+    assert [e.reason for e in errors] == [CHANNELS_MISMATCH]
+    assert pipe.n_streams == 0
+    d = len(model.channels)
+    block = FrameBlock("y", 0, 0.0, np.zeros((1, d), np.float32), None, 1e-9)
+    _, errors, _ = pipe.process([block])
+    assert [e.reason for e in errors] == [RATE_UNSUPPORTED]
+    assert pipe.n_streams == 0
+
+
+def test_a_gap_restarts_the_window(model: Recogniser, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    pipe = Pipeline(model)
+    first, _, _ = pipe.process([FrameBlock("w", 0, 0.0, walk[:200], None, None)])
+    assert first  # 200 raw frames (1.7 s) complete windows
+    # seq 5 after seq 0: a gap; the stream starts over at the new timestamp.
+    preds, errors, stats = pipe.process([FrameBlock("w", 5, 10.0, walk[:200], None, None)])
+    assert errors == []
+    assert stats.gaps == 1
+    assert len(preds) == len(first)
+    assert preds[0].time_start == pytest.approx(10.0)
+    assert [p.label for p in preds] == [p.label for p in first]
+
+
+def test_idle_streams_are_evicted(model: Recogniser) -> None:
+    clock = [0.0]
+    pipe = Pipeline(model, PipelineSettings(stream_ttl=5.0), clock=lambda: clock[0])
+    d = len(model.channels)
+    pipe.process([FrameBlock("a", 0, 0.0, np.zeros((1, d), np.float32), None, None)])
+    clock[0] = 3.0
+    pipe.process([FrameBlock("b", 0, 0.0, np.zeros((1, d), np.float32), None, None)])
+    clock[0] = 6.0
+    assert pipe.evict_idle() == ["a"]
+    assert pipe.stream_ids() == ["b"]
+
+
+def test_smoothing_and_publish_on_change(model: Recogniser, motions: dict[str, Motion]) -> None:
+    frames = np.concatenate(
+        [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
+    )
+    every = _feed(Pipeline(model, UNSMOOTHED), "x", frames)
+    changes = _feed(
+        Pipeline(model, PipelineSettings(smoothing=1, publish_mode="change")), "x", frames
+    )
+    labels = [p.label for p in every]
+    runs = [lab for i, lab in enumerate(labels) if i == 0 or lab != labels[i - 1]]
+    assert [p.label for p in changes] == runs
+    assert [p.seq for p in changes] == list(range(len(changes)))
+    smooth = _feed(Pipeline(model, PipelineSettings(smoothing=5)), "x", frames)
+    flips = sum(a.label != b.label for a, b in itertools.pairwise(smooth))
+    raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
+    assert flips <= raw_flips
+    assert smooth[-1].label == "sit"
+
+
+def _reference_smoothing(labels: list[str], k: int) -> list[str]:
+    """Majority of the last k; the published label stays while it ties; else the latest tied."""
+    out: list[str] = []
+    for i in range(len(labels)):
+        recent = labels[max(0, i - k + 1) : i + 1]
+        counts = Counter(recent)
+        best = max(counts.values())
+        if out and counts[out[-1]] == best:
+            out.append(out[-1])
+        else:
+            out.append(next(lab for lab in reversed(recent) if counts[lab] == best))
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from(["walk", "run", "sit", "unknown"]), max_size=40), st.integers(1, 7))
+def test_smoothing_is_the_majority_with_hysteresis(
+    model: Recogniser, labels: list[str], k: int
+) -> None:
+    pipe = Pipeline(model, PipelineSettings(smoothing=k))
+    st_ = _Stream(slot=0, next_seq=0, rate=120.0, columns=None, width=1, t0=0.0)
+    got = []
+    for label in labels:
+        st_.published = pipe._smooth(st_, label)
+        got.append(st_.published)
+    assert got == _reference_smoothing(labels, k)
+
+
+def test_smoothing_defaults_to_the_bundles(model: Recogniser) -> None:
+    assert model.smoothing_windows == 5
+    assert Pipeline(model).smoothing == 5
+    assert Pipeline(model, UNSMOOTHED).smoothing == 1
+
+
+def test_window_must_match_the_bundle(model: Recogniser) -> None:
+    with pytest.raises(ConfigError, match="retrain"):
+        Pipeline(model, PipelineSettings(window=20))
+    with pytest.raises(ConfigError, match="publish_mode"):
+        PipelineSettings(publish_mode="sometimes")
+
+
+def test_hop_may_not_exceed_the_bundles_window(model: Recogniser) -> None:
+    # Only the hop set: the configuration cannot compare it with a window it does not know.
+    window = model.spec.window
+    assert Pipeline(model, PipelineSettings(hop=window)).hop == window
+    with pytest.raises(ConfigError, match="never be classified"):
+        Pipeline(model, PipelineSettings(hop=window + 1))
+
+
+def test_a_gap_inside_one_call_equals_separate_calls(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    blocks = [FrameBlock("w", i, i / 120, walk[i : i + 1], None, None) for i in range(150)]
+    blocks += [
+        FrameBlock("w", 160 + i, 2.0 + i / 120, walk[i : i + 1], None, None) for i in range(150)
+    ]
+    one, errors, stats = Pipeline(model).process(blocks)
+    assert errors == []
+    assert stats.gaps == 1
+    split = Pipeline(model)
+    two = split.process(blocks[:150])[0] + split.process(blocks[150:])[0]
+    assert [(p.frames, p.time_end, p.label) for p in one] == [
+        (p.frames, p.time_end, p.label) for p in two
+    ]
+    assert one[-1].time_start >= 2.0
+
+
+def test_frames_of_the_wrong_width_are_rejected(model: Recogniser) -> None:
+    from motiond.daemon.protocol import WRONG_SIZE
+
+    pipe = Pipeline(model)
+    d = len(model.channels)
+    _, errors, _ = pipe.process(
+        [FrameBlock("a", 0, 0.0, np.zeros((1, d - 1), np.float32), None, None)]
+    )
+    assert [e.reason for e in errors] == [WRONG_SIZE]
+    assert pipe.n_streams == 0
+
+
+def test_input_far_from_every_class_is_unknown(model: Recogniser) -> None:
+    rng = np.random.default_rng(0)
+    d = len(model.channels)
+    for name, frames in {
+        "zeros": np.zeros((400, d), np.float32),
+        "noise": rng.normal(scale=30.0, size=(400, d)).astype(np.float32),
+    }.items():
+        pipe = Pipeline(model)
+        preds, errors, _ = pipe.process([FrameBlock(name, 0, 0.0, frames, None, None)])
+        preds += pipe.flush(name)[0]
+        assert errors == []
+        assert len(preds) > 5
+        assert {p.label for p in preds} == {"unknown"}, name
+        assert all(p.raw_label in model.classes for p in preds)
+        off = Pipeline(model, PipelineSettings(rejection=False))
+        kept = off.process([FrameBlock(name, 0, 0.0, frames, None, None)])[0]
+        assert "unknown" not in {p.label for p in kept}
+
+
+def _blocks(
+    stream: str,
+    frames: np.ndarray,
+    k: int,
+    seq0: int = 0,
+    t0: float = 0.0,
+    rate: float | None = None,
+) -> list[FrameBlock]:
+    """K-frame blocks of ``frames`` from ``seq0``; the first declares ``rate``."""
+    return [
+        FrameBlock(
+            stream, seq0 + j, t0 + i / 120, frames[i : i + k], None, rate if j == 0 else None
+        )
+        for j, i in enumerate(range(0, len(frames), k))
+    ]
+
+
+def _run(pipe: Pipeline, blocks: list[FrameBlock]) -> list[Prediction]:
+    """One process call per block, none rejected; the predictions."""
+    out: list[Prediction] = []
+    for block in blocks:
+        preds, errors, _ = pipe.process([block])
+        assert errors == []
+        out += preds
+    return out
+
+
+def test_a_stream_that_keeps_sending_is_not_evicted(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    # Its next message, nothing declared: the common path must keep it alive too.
+    walk = _model_frames(model, motions["walk"])
+    clock = [0.0]
+    pipe = Pipeline(model, PipelineSettings(stream_ttl=5.0), clock=lambda: clock[0])
+    for seq, t in enumerate((0.0, 4.0, 8.0, 12.0)):
+        clock[0] = t
+        pipe.process([FrameBlock("a", seq, t, walk[seq : seq + 1], None, None)])
+    clock[0] = 16.9
+    assert pipe.evict_idle() == []
+    clock[0] = 17.1
+    assert pipe.evict_idle() == ["a"]
+
+
+def test_a_reused_slot_starts_clean(model: Recogniser, motions: dict[str, Motion]) -> None:
+    pipe = Pipeline(model, UNSMOOTHED)
+    _run(pipe, _blocks("old", _model_frames(model, motions["walk"])[:90], 30))
+    pipe.close("old")
+    sit = _model_frames(model, motions["sit"])
+    got = _run(pipe, _blocks("new", sit, 10))  # in the slot "old" left
+    want = _run(Pipeline(model, UNSMOOTHED), _blocks("new", sit, 10))
+    assert len(want) > 3
+    assert [(p.frames, p.label, p.distance) for p in got] == [
+        (p.frames, p.label, p.distance) for p in want
+    ]
+
+
+def test_a_new_rate_restarts_the_stream_at_that_rate(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    golf = _model_frames(model, motions["golf"])
+    at_60 = golf[::2]  # the same motion, taken as 60 Hz
+    pipe = Pipeline(model, UNSMOOTHED)
+    _run(pipe, _blocks("s", golf[:200], 20, rate=120.0))
+    got = _run(pipe, _blocks("s", at_60, 10, seq0=10, t0=5.0, rate=60.0))
+    want = _run(Pipeline(model, UNSMOOTHED), _blocks("s", at_60, 10, t0=5.0, rate=60.0))
+    assert len(want) > 3
+    assert [(p.frames, p.label, p.time_start) for p in got] == [
+        (p.frames, p.label, p.time_start) for p in want
+    ]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-6)
+
+
+def test_top_k_lists_the_nearest_classes(model: Recogniser, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    for k in (1, 2):
+        preds = _run(Pipeline(model, PipelineSettings(top_k=k)), _blocks("w", walk, 40))
+        assert preds
+        for p in preds:
+            assert len(p.top) == k
+            assert p.top[0] == (p.raw_label, pytest.approx(p.distance))
+            distances = [d for _, d in p.top]
+            assert distances == sorted(distances)
+            assert len({c for c, _ in p.top}) == k
+
+
+def test_inference_in_chunks_of_batch_max_frames_changes_nothing(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    block = [FrameBlock("w", 0, 0.0, _model_frames(model, motions["walk"])[:600], None, None)]
+    want, _, _ = Pipeline(model, UNSMOOTHED).process(block)
+    got, _, stats = Pipeline(model, PipelineSettings(smoothing=1, batch_max_frames=7)).process(
+        block
+    )
+    assert max(stats.inference_frames) <= 7 < sum(stats.inference_frames)
+    assert len(want) > 3
+    assert [(p.frames, p.label) for p in got] == [(p.frames, p.label) for p in want]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-6)
+
+
+def test_a_gap_also_forgets_the_smoothing_history(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    sit = _model_frames(model, motions["sit"])
+    smoothed = PipelineSettings(smoothing=5)
+    pipe = Pipeline(model, smoothed)
+    before = _run(pipe, _blocks("x", walk, 30))
+    after = _run(pipe, _blocks("x", sit, 30, seq0=1000, t0=100.0))  # a gap in seq
+    fresh = _run(Pipeline(model, smoothed), _blocks("x", sit, 30, t0=100.0))
+    assert [p.label for p in after] == [p.label for p in fresh]
+    # The history the gap dropped would have outvoted the first sit windows.
+    assert before[-1].label != fresh[0].label

@@ -1,0 +1,328 @@
+"""``motiond train``: data discovery, settings, the bundle and its parity contracts."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motiond.errors import BundleError, ConfigError, SpecError
+from motiond.io.loader import load_motion
+from motiond.models.motion import Motion
+from motiond.models.recogniser import load_recogniser
+from motiond.models.recognition import window_descriptors, window_sums
+from motiond.trainer.evaluate import evaluate
+from motiond.trainer.train import (
+    LabelledFile,
+    TrainConfig,
+    find_labelled,
+    train,
+    train_bundle,
+)
+
+pytestmark = pytest.mark.data
+
+QUICK = TrainConfig(gpdm_rounds=3, max_frames=100)
+
+
+def test_labels_table_skips_skeletons_and_filters_classes(cmu_dir: Path) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "walk"])
+    assert {it.label for it in items} == {"golf", "walk"}
+    assert [it.label for it in items] == sorted(
+        (it.label for it in items), key=["golf", "walk"].index
+    )
+    assert all(it.path.suffix == ".amc" and it.path.is_file() for it in items)
+    assert {it.group for it in items if it.label == "golf"} == {"64"}  # the subject column
+    everything = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", exclude=["box"])
+    assert "skeleton" not in {it.label for it in everything}
+    assert "box" not in {it.label for it in everything}
+    with pytest.raises(ConfigError, match="no files"):
+        find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["swim"])
+    with pytest.raises(ConfigError, match="no such class"):
+        find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", exclude=["swim"])
+
+
+def test_one_folder_per_class(cmu_dir: Path, tmp_path: Path) -> None:
+    for label, files in {
+        "walk": ["35/35_01.amc"],
+        "golf": ["64/64_01.amc", "64/64_02.amc"],
+    }.items():
+        for f in files:
+            src = cmu_dir / f
+            dst = tmp_path / label / src.parent.name
+            dst.mkdir(parents=True, exist_ok=True)
+            (dst / src.name).symlink_to(src)
+            asf = src.parent / f"{src.parent.name}.asf"
+            if not (dst / asf.name).exists():
+                (dst / asf.name).symlink_to(asf)
+    items = find_labelled(tmp_path)
+    assert sorted((it.label, it.path.name) for it in items) == [
+        ("golf", "64_01.amc"),
+        ("golf", "64_02.amc"),
+        ("walk", "35_01.amc"),
+    ]
+    assert load_motion(items[0].path).n_frames > 0  # the skeleton beside it is found
+
+
+def test_train_config_from_toml(tmp_path: Path) -> None:
+    p = tmp_path / "train.toml"
+    p.write_text('mode = "paper"\nwindow_seconds = 0.5\ngpdm_rounds = 7\n')
+    cfg = TrainConfig.from_toml(p, gpdm_rounds=9, hop_seconds=None)
+    assert (cfg.mode, cfg.window_frames, cfg.gpdm_rounds, cfg.hop_frames) == ("paper", 20, 9, 10)
+    p.write_text("windw_seconds = 1\n")
+    with pytest.raises(ConfigError, match="unknown settings"):
+        TrainConfig.from_toml(p)
+    with pytest.raises(ConfigError, match="mode"):
+        TrainConfig(mode="fast")
+    with pytest.raises(ConfigError, match="at least 2"):
+        TrainConfig(window_seconds=0.01)
+    with pytest.raises(ConfigError, match="longer than window_seconds"):
+        TrainConfig(window_seconds=1.0, hop_seconds=2.0)
+    with pytest.raises(ConfigError, match="n_jobs must not be 0"):
+        TrainConfig(n_jobs=0)
+    for bad in (-1.0, float("nan"), "5"):
+        with pytest.raises(ConfigError, match="rejection_k"):
+            TrainConfig(rejection_k=bad)  # type: ignore[arg-type]
+    p.write_text('root_joint = "Hips"\nexclude_joints = ["LeftHand", "RightHand"]\n')
+    cfg = TrainConfig.from_toml(p)
+    assert (cfg.root_joint, cfg.exclude_joints) == ("Hips", ("LeftHand", "RightHand"))
+    for bad in ("LeftHand", 5, None, [""]):
+        with pytest.raises(ConfigError, match="exclude_joints"):
+            TrainConfig(exclude_joints=bad)  # type: ignore[arg-type]
+
+
+def test_a_file_listed_twice_is_refused(cmu_dir: Path, tmp_path: Path) -> None:
+    table = tmp_path / "labels.tsv"
+    table.write_text("file\tlabel\n16/16_15.amc\twalk\n09/09_01.amc\trun\n16/16_15.amc\trun\n")
+    with pytest.raises(ConfigError, match=r"16/16_15.amc is listed twice \(as 'walk' and 'run'\)"):
+        find_labelled(cmu_dir, table)
+
+
+def test_training_refuses_non_finite_values_and_mixed_units_naming_the_file(
+    cmu_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])[:3]
+    motions = {it.path: load_motion(it.path) for it in items}
+    bad = items[1].path
+    frames = motions[bad].frames.copy()
+    frames[7, 4] = np.nan
+    with pytest.raises(ConfigError, match=rf"{bad}: frame 7 channel \S+ is nan"):
+        train(items, QUICK, motions={**motions, bad: motions[bad].replace(frames=frames)})
+    metres = motions[bad].replace(length_unit_m=1.0)
+    with pytest.raises(ConfigError, match=rf"mix length units: .* {bad} in 1 m"):
+        train(items, QUICK, motions={**motions, bad: metres})
+    # A file that states no unit is taken to share the others' (said in the log).
+    first = items[0].path
+    unit = motions[first].length_unit_m
+    assert unit is not None
+    with caplog.at_level("WARNING", logger="motiond.trainer.train"):
+        trained = train(
+            items, QUICK, motions={**motions, first: motions[first].replace(length_unit_m=None)}
+        )
+    assert "1 of 3 files state no length unit" in caplog.text
+    assert trained.manifest["units"]["length_unit_m"] == unit
+
+
+def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> None:
+    model = load_recogniser(tiny_bundle)
+    m = model.manifest
+    assert m["format"] == "motiond-bundle"
+    assert m["format_version"] == 1
+    assert set(m["files"]) == {
+        "projection.onnx",
+        "prototypes.npz",
+        "preprocess.json",
+        "latents.npz",
+    }
+    assert m["classes"] == ["walk", "golf", "sit"] == list(model.classes)
+    assert set(m["thresholds"]) == set(m["classes"])
+    assert len(m["channels"]) == 50
+    assert m["frame_rate"] == 40.0
+    assert m["input_frame_rate"] == 120.0
+    assert m["window"] == {"seconds": 1.0, "frames": 40}
+    assert m["hop"]["frames"] == 10
+    assert m["training"]["n_files"] == len(m["training"]["files"]) > 0
+    assert all(np.isfinite(v["objective"]) for v in m["training"]["fits"].values())
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle, broken)
+    data = bytearray((broken / "prototypes.npz").read_bytes())
+    data[-10] ^= 0xFF
+    (broken / "prototypes.npz").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        load_recogniser(broken)
+
+    newer = tmp_path / "newer"
+    shutil.copytree(tiny_bundle, newer)
+    manifest = json.loads((newer / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (newer / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="version 99"):
+        load_recogniser(newer)
+
+
+@pytest.fixture(scope="module")
+def quick(cmu_dir: Path) -> tuple[list[LabelledFile], object]:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])
+    return items, train(items[:-1], QUICK)
+
+
+def test_onnx_projection_equals_numpy_on_real_frames(quick: tuple) -> None:
+    items, trained = quick
+    model = trained.model
+    motion = load_motion(items[-1].path)  # not trained on
+    feats = model.preprocessor.features(motion)
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    onnx_latents = model.project(feats)
+    for i, space in enumerate(model.spaces):
+        ref = trained.class_models[space].project(z)
+        scale = np.abs(ref).max()
+        np.testing.assert_allclose(onnx_latents[:, i], ref, atol=1e-4 * max(scale, 1.0))
+
+
+def test_projecting_training_frames_reproduces_fitted_latents(quick: tuple) -> None:
+    _, trained = quick
+    for space, gpdm in trained.class_models.items():
+        # Back-constrained: the fitted latents are the projection of the training poses.
+        poses = gpdm.bc_centres_ + gpdm.mean_
+        feats = poses * trained.model.preprocessor.scale_ + trained.model.preprocessor.mean_
+        got = trained.model.project(feats)[:, trained.model.spaces.index(space)]
+        scale = np.abs(gpdm.X_).max()
+        np.testing.assert_allclose(got, gpdm.X_, atol=1e-4 * scale)
+
+
+def test_save_load_classify_equals_in_memory(quick: tuple, tmp_path: Path) -> None:
+    items, trained = quick
+    out = tmp_path / "b"
+    from motiond.models.bundle import write_bundle
+
+    write_bundle(out, trained.files, trained.manifest)
+    loaded = load_recogniser(out)
+    test = items[-1:]
+    a = evaluate(trained.model, test)
+    b = evaluate(loaded, test)
+    pa = a.predictions[str(test[0].path)]
+    pb = b.predictions[str(test[0].path)]
+    assert len(pa) == len(pb) > 0
+    assert [p.label for p in pa] == [p.label for p in pb]
+    assert [p.distance for p in pa] == [p.distance for p in pb]
+
+
+def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
+    items, trained = quick
+    model = trained.model
+    first = items[0]
+    feats = model.preprocessor.features(load_motion(first.path))
+    sums = window_sums(
+        model.project(feats), model.spec.window, trained.manifest["prototype_hop_frames"]
+    )
+    desc = window_descriptors(model.spec, sums)
+    m = model.matcher
+    z = (desc - m.center_) / m.scale_
+    # Every window of a training trial is a prototype: distance 0 to its own class.
+    d = m.class_distances(desc)
+    # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)
+    np.testing.assert_allclose(d[:, m.classes_.index(first.label)], 0.0, atol=1e-2)
+    assert z.shape[1] == m.prototypes_.shape[1]
+
+
+def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
+    # Two "folds" share the golf trials and differ in the sit ones, so their
+    # preprocessing means differ; golf's GPDM comes from the cache in the second.
+    items, _ = quick
+    golf = [it for it in items if it.label == "golf"]
+    sit = [it for it in items if it.label == "sit"]
+    assert golf
+    assert len(sit) >= 2
+    cfg = replace(QUICK, projection_centres=0)
+    cache: dict = {}
+    first = train(golf + sit[:1], cfg, model_cache=cache)
+    cached = train(golf + sit[1:], cfg, model_cache=cache)
+    fresh = train(golf + sit[1:], cfg)
+    shift = np.abs(first.model.preprocessor.mean_ - fresh.model.preprocessor.mean_).max()
+    assert shift > 0.1  # the means do differ
+    feats = fresh.model.preprocessor.features(load_motion(golf[0].path))
+    g = list(fresh.model.spaces).index("golf")
+    want = fresh.model.project(feats)[:, g]
+    got = cached.model.project(feats)[:, g]
+    np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
+    assert cached.manifest["thresholds"]["golf"] == pytest.approx(
+        fresh.manifest["thresholds"]["golf"], rel=1e-4
+    )
+
+
+def test_another_root_joint_name_trains_the_same_model(quick: tuple) -> None:
+    # As a BVH file names its root "Hips": the same frames under other names.
+    items, _ = quick
+
+    def renamed(motion: Motion) -> Motion:
+        channels = [c.replace("root.", "Hips.", 1) for c in motion.channels]
+        orders = {("Hips" if j == "root" else j): o for j, o in motion.rotation_orders.items()}
+        return motion.replace(channels=tuple(channels), rotation_orders=orders)
+
+    train_items = items[:-1]
+    cmu = {it.path: load_motion(it.path) for it in train_items}
+    bvh_like = {p: renamed(m) for p, m in cmu.items()}
+    want = train(train_items, QUICK, motions=cmu)
+    with pytest.raises(SpecError, match="root joint 'root'"):
+        train(train_items, QUICK, motions=bvh_like)
+    got = train(train_items, replace(QUICK, root_joint="Hips"), motions=bvh_like)
+    assert got.model.preprocessor.root_joint == "Hips"
+    assert got.manifest["thresholds"] == want.manifest["thresholds"]
+    probe = load_motion(items[-1].path)
+    np.testing.assert_array_equal(
+        got.model.project(got.model.preprocessor.features(renamed(probe))),
+        want.model.project(want.model.preprocessor.features(probe)),
+    )
+
+
+def test_reduced_projection_is_what_the_bundle_runs(quick: tuple) -> None:
+    items, full = quick
+    cfg = TrainConfig(gpdm_rounds=3, max_frames=100, projection_centres=30)
+    trained = train(items[:-1], cfg, model_cache={})
+    model = trained.model
+    report = trained.manifest["training"]["centres"]
+    assert set(report) == set(model.spaces)
+    assert all(r["before"] > r["after"] == 30 for r in report.values())
+    assert all(0 < r["rms_error"] <= r["max_error"] < 1 for r in report.values())
+    assert json.loads(model.session.get_modelmeta().custom_metadata_map["motiond.centres"]) == [
+        30
+    ] * len(model.spaces)
+    # The graph is the reduced numpy map, on frames of a trial not trained on.
+    feats = model.preprocessor.features(load_motion(items[-1].path))
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    got = model.project(feats)
+    for i, space in enumerate(model.spaces):
+        ref = trained.class_models[space].project(z)
+        np.testing.assert_allclose(got[:, i], ref, atol=1e-4 * max(np.abs(ref).max(), 1.0))
+        # ... and close to the full map, as the manifest says.
+        whole = full.class_models[space].project(z)
+        rms = np.sqrt(np.mean((got[:, i] - whole) ** 2)) / whole.std()
+        assert rms < 0.1, (space, rms)
+    # Prototypes come from the reduced graph: training windows still sit at distance 0.
+    first = items[0]
+    sums = window_sums(
+        model.project(model.preprocessor.features(load_motion(first.path))),
+        model.spec.window,
+        trained.manifest["prototype_hop_frames"],
+    )
+    d = model.matcher.class_distances(window_descriptors(model.spec, sums))
+    np.testing.assert_allclose(d[:, model.matcher.classes_.index(first.label)], 0.0, atol=1e-2)
+    assert trained.manifest["training"]["config"]["projection_centres"] == 30
+
+
+def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
+    items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "walk"])
+    cfg = TrainConfig(mode="paper", gpdm_rounds=3, max_frames=100)
+    trained = train_bundle(tmp_path / "paper", items, cfg)
+    model = load_recogniser(tmp_path / "paper")
+    assert model.spaces == ("shared",)
+    assert model.spec.blocks == ("invariants",)
+    assert model.spec.scale == "raw"
+    assert model.manifest["matching"]["normalization"] == "max"
+    assert model.matcher.prototypes_.shape[1] == 4
+    assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100
