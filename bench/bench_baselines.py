@@ -37,30 +37,35 @@ Run from the repository root (needs the bench extra: ``pip install -e '.[bench]'
 
 from __future__ import annotations
 
-import os
+import argparse
+import contextlib
+import importlib
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 
-# One BLAS thread: per-window costs are then those of a single-threaded daemon.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
+from motiond.data import data_root
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
+from motiond.models.motion import Motion
+from motiond.models.preprocess import Preprocessor
+from motiond.trainer.folds import Fold, subject_folds
+from motiond.trainer.scores import classification_report, file_accuracy
+from motiond.trainer.windows import sliding_windows
 
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from motiond.data import data_root  # noqa: E402
-from motiond.io.labels import read_index  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.models.motion import Motion  # noqa: E402
-from motiond.models.preprocess import Preprocessor  # noqa: E402
-from motiond.trainer.folds import Fold, subject_folds  # noqa: E402
-from motiond.trainer.scores import classification_report, file_accuracy  # noqa: E402
-from motiond.trainer.windows import sliding_windows  # noqa: E402
+# One BLAS/OpenMP thread: per-window costs are then those of a single-threaded
+# daemon. threadpoolctl reaches the libraries loaded so far: this follows the
+# imports, and loads tslearn (DTW, the bench extra) first, with the BLAS build and
+# OpenMP runtime it brings.
+with contextlib.suppress(ImportError):
+    importlib.import_module("tslearn.metrics")
+threadpool_limits(1)
 
 FloatArray = NDArray[np.float64]
 

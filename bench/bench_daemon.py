@@ -50,7 +50,9 @@ from __future__ import annotations
 
 import os
 
-# One BLAS/OpenMP thread in every process (the daemon batches instead).
+# One BLAS/OpenMP thread in every process (the daemon batches instead). Set in the
+# environment, not with threadpoolctl: the `motiond serve` subprocesses and the
+# spawned sender and receiver inherit it and size their pools from it at start.
 os.environ["OMP_NUM_THREADS"] = "1"
 os.environ["OPENBLAS_NUM_THREADS"] = "1"
 os.environ["MKL_NUM_THREADS"] = "1"

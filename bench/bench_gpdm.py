@@ -13,30 +13,24 @@ Run from the repository root::
     .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference
     .venv/bin/python bench/bench_gpdm.py --repeat 1 --spread 10   # rounding sensitivity
 
-BLAS is pinned to one thread (threadpoolctl when installed, else the
-OMP/OpenBLAS environment variables, set before numpy is imported).
+BLAS is pinned to one thread (threadpoolctl) around the timed fits.
 """
 
 from __future__ import annotations
 
-import os
+import argparse
+import contextlib
+import statistics
+import sys
+import time
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
-
-from motiond.data import data_root  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.trainer.gpdm import (  # noqa: E402
+from motiond.data import data_root
+from motiond.io.loader import load_motion
+from motiond.trainer.gpdm import (
     GPDM,
     GPDMProblem,
     neg_log_posterior,

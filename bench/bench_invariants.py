@@ -14,12 +14,6 @@ Usage::
 
 from __future__ import annotations
 
-import os
-
-# Single core: BLAS thread pools must be sized before numpy is imported.
-os.environ["OMP_NUM_THREADS"] = "1"
-os.environ["OPENBLAS_NUM_THREADS"] = "1"
-
 import argparse
 import platform
 import time
@@ -28,6 +22,7 @@ from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from motiond.models.invariants import (
     RULES,
@@ -35,6 +30,10 @@ from motiond.models.invariants import (
     curve_invariants,
     sliding_invariants,
 )
+
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far, so this follows the imports.
+threadpool_limits(1)
 
 T = 40
 

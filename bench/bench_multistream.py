@@ -16,25 +16,26 @@ Usage::
 
 from __future__ import annotations
 
-import os
-
-# Single core: BLAS thread pools must be sized before numpy is imported.
-os.environ["OMP_NUM_THREADS"] = "1"
-os.environ["OPENBLAS_NUM_THREADS"] = "1"
-os.environ["MKL_NUM_THREADS"] = "1"
-
 import argparse
+import importlib
 import platform
 import sys
 import time
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from motiond.data import data_root
 from motiond.io.loader import load_motion
 from motiond.models.multistream import MultiStreamPreprocessor
 from motiond.models.preprocess import Preprocessor
+
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far: this follows the imports, and loads scipy's BLAS
+# build (the exact mode's scipy would load it later) first.
+importlib.import_module("scipy.linalg")
+threadpool_limits(1)
 
 RATE = 120.0
 TRIALS = ["35/35_01", "64/64_01", "05/05_06", "14/14_32", "16/16_15"]

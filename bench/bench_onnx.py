@@ -25,26 +25,26 @@ Run from the repository root (about 6 s)::
 
 from __future__ import annotations
 
-import os
+import argparse
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
+from motiond.data import data_root
+from motiond.io.loader import load_motion
+from motiond.models.preprocess import Preprocessor
+from motiond.models.projection import load_session, run_projection
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.onnx_export import build_projection_graph, project_reference, save_projection
 
-import numpy as np  # noqa: E402
-
-from motiond.data import data_root  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.models.preprocess import Preprocessor  # noqa: E402
-from motiond.models.projection import load_session, run_projection  # noqa: E402
-from motiond.trainer.gpdm import GPDM  # noqa: E402
-from motiond.trainer.onnx_export import build_projection_graph, project_reference, save_projection  # noqa: E402
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far, so this follows the imports.
+threadpool_limits(1)
 
 
 def per_frame_us(fn: Callable[[], object], frames: int, budget: float = 0.5) -> float:

@@ -27,27 +27,27 @@ Run from the repository root::
 
 from __future__ import annotations
 
-import os
+import argparse
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.protocol import FrameBlock
+from motiond.data import data_root
+from motiond.io.loader import load_motion
+from motiond.models.multistream import MultiStreamPreprocessor
+from motiond.models.recogniser import Recogniser, load_recogniser
+from motiond.models.recognition import WindowAccumulator, window_descriptors
+from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
 
-import numpy as np  # noqa: E402
-
-from motiond.daemon.pipeline import Pipeline, PipelineSettings  # noqa: E402
-from motiond.daemon.protocol import FrameBlock  # noqa: E402
-from motiond.data import data_root  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.models.multistream import MultiStreamPreprocessor  # noqa: E402
-from motiond.models.recogniser import Recogniser, load_recogniser  # noqa: E402
-from motiond.models.recognition import WindowAccumulator, window_descriptors  # noqa: E402
-from motiond.trainer.train import TrainConfig, find_labelled, train_bundle  # noqa: E402
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far, so this follows the imports.
+threadpool_limits(1)
 
 CLASSES = ("walk", "run", "jump", "kick", "golf", "karate", "dance", "sit", "climb")
 

@@ -47,38 +47,38 @@ Run from the repository root (about 2 minutes on 2 cores)::
 
 from __future__ import annotations
 
-import os
+import argparse
+import copy
+import math
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import copy  # noqa: E402
-import math  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from motiond.data import data_root  # noqa: E402
-from motiond.errors import ConfigError  # noqa: E402
-from motiond.io.labels import read_index  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.models.motion import Motion  # noqa: E402
-from motiond.models.preprocess import Preprocessor  # noqa: E402
-from motiond.trainer.gpdm import (  # noqa: E402
+from motiond.data import data_root
+from motiond.errors import ConfigError
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
+from motiond.models.motion import Motion
+from motiond.models.preprocess import Preprocessor
+from motiond.trainer.gpdm import (
     GPDM,
     REFINE_STEPS,
     kernel_regression_weights,
     median_inverse_width,
     pose_kernel,
 )
-from motiond.trainer.kernels import sq_dists  # noqa: E402
+from motiond.trainer.kernels import sq_dists
+
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far, so this follows the imports.
+threadpool_limits(1)
 
 FloatArray = NDArray[np.float64]
 

@@ -29,27 +29,28 @@ Run from the repository root::
 
 from __future__ import annotations
 
-import os
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+from motiond.daemon.pipeline import PipelineSettings
+from motiond.data import data_root
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
+from motiond.trainer.evaluate import evaluate
+from motiond.trainer.folds import subject_folds
+from motiond.trainer.scores import classification_report, file_accuracy
+from motiond.trainer.train import LabelledFile, TrainConfig, find_labelled, train
 
-from motiond.daemon.pipeline import PipelineSettings  # noqa: E402
-from motiond.data import data_root  # noqa: E402
-from motiond.io.labels import read_index  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.trainer.evaluate import evaluate  # noqa: E402
-from motiond.trainer.folds import subject_folds  # noqa: E402
-from motiond.trainer.scores import classification_report, file_accuracy  # noqa: E402
-from motiond.trainer.train import LabelledFile, TrainConfig, find_labelled, train  # noqa: E402
+# One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
+# the libraries loaded so far, so this follows the imports.
+threadpool_limits(1)
 
 CLASSES = ("walk", "run", "jump", "kick", "golf", "karate", "dance", "sit", "climb")
 

@@ -37,36 +37,30 @@ BLAS is pinned to one thread per process (workers get one from joblib).
 
 from __future__ import annotations
 
-import os
+import argparse
+import logging
+import math
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
-_T_START = __import__("time").perf_counter()
-
-import argparse  # noqa: E402
-import logging  # noqa: E402
-import math  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from motiond.data import data_root  # noqa: E402
-from motiond.io.labels import read_index  # noqa: E402
-from motiond.io.loader import load_motion  # noqa: E402
-from motiond.models.preprocess import Preprocessor  # noqa: E402
-from motiond.trainer.classfit import (  # noqa: E402
+from motiond.data import data_root
+from motiond.io.labels import read_index
+from motiond.io.loader import load_motion
+from motiond.models.preprocess import Preprocessor
+from motiond.trainer.classfit import (
     DEFAULT_MAX_FRAMES,
     ClassModels,
     fit_class_models,
     format_summary,
 )
-from motiond.trainer.gpdm import (  # noqa: E402
+from motiond.trainer.gpdm import (
     ALPHA_INIT,
     BETA_INIT,
     GPDM,
@@ -74,7 +68,14 @@ from motiond.trainer.gpdm import (  # noqa: E402
     neg_log_posterior,
     pack_params,
 )
-from motiond.trainer.segments import Segment, held_out_masks  # noqa: E402
+from motiond.trainer.segments import Segment, held_out_masks
+
+# One BLAS/OpenMP thread in this process (the fit workers limit their own, see
+# motiond.trainer.parallel). threadpoolctl reaches the libraries loaded so far, so
+# this follows the imports.
+threadpool_limits(1)
+# The wall time counts from here: loading, preprocessing and fitting.
+_T_START = time.perf_counter()
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
