@@ -8,17 +8,20 @@ descriptors tell motions apart.
 Subpackages
 -----------
 motiond.models
-    What a trained model is: the motion value, preprocessing spec, curve
-    moment invariants. Pure numpy/scipy, shared by trainer and daemon.
+    What a trained model is, shared by trainer and daemon: the motion value,
+    preprocessing, curve moment invariants, window descriptors, matching, the
+    bundle and the loaded ``Recogniser``. numpy, scipy and onnxruntime; no
+    sockets, metrics or training.
+motiond.io
+    Motion-capture readers and the labels table.
 motiond.trainer
-    Offline: motion-capture readers, latent-space fitting, ``describe``.
+    Offline: latent-space fitting, the ONNX export, ``train``, ``evaluate``,
+    ``describe``.
 motiond.daemon
     Online: the streaming recogniser.
 
-Shape letters used in docstrings
---------------------------------
-T frames, D channels, Q latent dimensions, B batch of curves or windows,
-W window length in frames, C classes, S streams.
+Docstrings state array shapes with the letters of the table in
+docs/development.md ("Shape letters").
 """
 
 from importlib.metadata import PackageNotFoundError, version
