@@ -11,11 +11,14 @@ batch, not per frame. The reference is ``docs/metrics.md``.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
 from motiond.daemon.protocol import PUBLISH_KINDS, REJECT_REASONS
+
+if TYPE_CHECKING:
+    from motiond.daemon.pipeline import BatchStats
 
 __all__ = [
     "BATCH_FRAME_BUCKETS",
@@ -246,6 +249,25 @@ class DaemonMetrics:
         """Record one onnxruntime call: its duration and its number of frames."""
         self.inference.observe(seconds)
         self.batch_frames.observe(frames)
+
+    def pipeline_batch(self, stats: BatchStats) -> None:
+        """Count what one :meth:`Pipeline.process` call did, from its ``stats``.
+
+        Its rejections, refused streams, gaps, windows classified, published
+        labels and onnxruntime calls (duration and frames of each).
+        """
+        for reason, count in stats.rejected.items():
+            self.rejected(reason, count, stats.rejected_frames[reason])
+        if stats.refused_streams:
+            self.refused_stream(stats.refused_streams)
+        if stats.gaps:
+            self.gaps(stats.gaps)
+        if stats.windows:
+            self.classified(stats.windows)
+        for label, count in stats.labels.items():
+            self.predicted(label, count)
+        for seconds, frames in zip(stats.inference_seconds, stats.inference_frames, strict=True):
+            self.observe_inference(seconds, frames)
 
     def set_model(self, name: str, version: str, sha256: str, labels: Iterable[str] = ()) -> None:
         """Describe the model in use and create its label series at 0.

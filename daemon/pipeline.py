@@ -21,7 +21,9 @@ and runs the stages over all their streams at once:
 
 A rejected block never changes any stream's state: every check happens
 before anything is written. ``motiond evaluate`` and ``motiond replay``-
-driven tests use this class directly; ``motiond serve`` wraps it in sockets.
+driven tests use this class directly; ``motiond serve`` wraps it in sockets
+(:mod:`motiond.daemon.server`), after :mod:`motiond.daemon.intake` decoded the
+blocks, and builds it with :func:`motiond.daemon.build.build_pipeline`.
 """
 
 from __future__ import annotations

@@ -1,16 +1,30 @@
 """``motiond serve``: the streaming recogniser on ZeroMQ sockets.
 
-One thread owns every ZeroMQ socket and runs the loop: poll the ingest
-sockets (a PULL socket bound at ``ingest_bind``, a SUB socket connected to
-``ingest_connect``) with a short timeout; when one is readable, drain up to
-:data:`MAX_BATCH_MESSAGES` messages (or ``batch_max_frames`` frames) without
-blocking, decode each one (:func:`~motiond.daemon.protocol.decode_ingest`),
-run the whole batch through one :meth:`Pipeline.process
-<motiond.daemon.pipeline.Pipeline.process>` call, and publish its
-predictions and rejections on the PUB socket (``publish_bind``). The
-metrics HTTP server, the ZAP authenticator (CURVE) and a model reload run in
-threads of their own; a reload hands its result to the loop, which swaps it
-in between two batches.
+A message's path through the daemon, and the module of each step:
+
+1. **receive** (this module): the loop polls the ingest sockets (a PULL
+   socket bound at ``ingest_bind``, a SUB socket connected to
+   ``ingest_connect``) with a short timeout and, when one is readable,
+   drains up to :data:`MAX_BATCH_MESSAGES` messages (or ``batch_max_frames``
+   frames) without blocking;
+2. **decode** (:mod:`~motiond.daemon.intake` on
+   :mod:`~motiond.daemon.protocol`, the one place wire input is validated):
+   each message becomes a frame block of one batch, with the channels and
+   rate its stream declared before (kept over a reload);
+3. **window, project, invariants, classify**
+   (:mod:`~motiond.daemon.pipeline`): the whole batch in one
+   :meth:`Pipeline.process <motiond.daemon.pipeline.Pipeline.process>` call
+   (preprocessing and resampling, one onnxruntime projection, the moment
+   invariants of each completed window, the nearest prototypes);
+4. **publish** (this module, encoded by :mod:`~motiond.daemon.protocol`):
+   predictions and rejections on the PUB socket (``publish_bind``), counted
+   in :mod:`~motiond.daemon.metrics`.
+
+:mod:`~motiond.daemon.build` loads and smoke-tests the bundle into a
+pipeline, at start and at each reload; :mod:`~motiond.daemon.logs` formats
+the log lines. The metrics HTTP server, the ZAP authenticator (CURVE) and a
+model reload run in threads of their own; a reload hands its result to the
+loop, which swaps it in between two batches.
 
 Nothing a client sends can stop the loop: a rejected message is counted,
 reported on ``error/<stream>/`` and dropped; an unexpected exception while
@@ -28,40 +42,32 @@ STOPPING (:mod:`motiond.daemon.notify`).
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import os
 import signal
-import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
-from datetime import UTC, datetime
-from functools import partial
 from types import FrameType
-from typing import IO, Any, Final
+from typing import Any, Final
 
-import numpy as np
 import zmq
 from prometheus_client import CollectorRegistry
 
+from motiond.daemon.build import build_pipeline
 from motiond.daemon.config import DaemonConfig, parse_host_port
 from motiond.daemon.events import ErrorEvent, Prediction
 from motiond.daemon.http import HealthServer
+from motiond.daemon.intake import Batch, Intake
+from motiond.daemon.logs import ThrottledLog, configure_logging
 from motiond.daemon.metrics import DaemonMetrics
 from motiond.daemon.notify import notify, reloading_states, watchdog_interval
-from motiond.daemon.pipeline import BatchStats, Pipeline, PipelineSettings
+from motiond.daemon.pipeline import BatchStats, Pipeline
 from motiond.daemon.protocol import (
     TOO_MANY_STREAMS,
     UNDECODABLE,
-    WRONG_SIZE,
-    FrameBlock,
     IngestError,
-    decode_ingest,
     encode_error,
     encode_prediction,
     encode_status,
@@ -75,21 +81,11 @@ from motiond.daemon.security import (
     reload_allow_list,
     start_authenticator,
 )
-from motiond.errors import BundleError, ConfigError, MotiondError
-from motiond.models.recogniser import Recogniser, load_recogniser
+from motiond.errors import ConfigError, MotiondError
+from motiond.models.recogniser import Recogniser
 from motiond.models.recognition import UNKNOWN
 
-__all__ = [
-    "MAX_BATCH_MESSAGES",
-    "POLL_MS",
-    "JsonFormatter",
-    "Server",
-    "build_pipeline",
-    "configure_logging",
-    "main",
-    "pipeline_settings",
-    "smoke_test",
-]
+__all__ = ["EVICT_INTERVAL", "MAX_BATCH_MESSAGES", "POLL_MS", "Server", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -99,174 +95,6 @@ POLL_MS: Final = 50
 MAX_BATCH_MESSAGES: Final = 4096
 #: Seconds between two idle-stream sweeps.
 EVICT_INTERVAL: Final = 1.0
-#: Seconds between two log lines about the same kind of unexpected problem.
-LOG_INTERVAL: Final = 10.0
-
-
-# ---------------------------------------------------------------------- model
-
-
-def pipeline_settings(config: DaemonConfig, model: Recogniser) -> PipelineSettings:
-    """The :class:`PipelineSettings` of ``config`` (seconds -> frames at ``model.rate``)."""
-    window = hop = None
-    if config.window_seconds is not None:
-        window = max(1, round(config.window_seconds * model.rate))
-    if config.hop_seconds is not None:
-        hop = max(1, round(config.hop_seconds * model.rate))
-    return PipelineSettings(
-        window=window,
-        hop=hop,
-        smoothing=config.smoothing_windows,
-        publish_mode=config.publish_mode,
-        top_k=config.top_k,
-        rejection=config.rejection,
-        max_streams=config.max_streams,
-        stream_ttl=config.stream_ttl_seconds,
-        batch_max_frames=config.batch_max_frames,
-        shard_index=config.shard_index,
-        shard_count=config.shard_count,
-    )
-
-
-def smoke_test(model: Recogniser, settings: PipelineSettings) -> None:
-    """Classify a window and a hop of zero frames on a scratch pipeline.
-
-    Raises
-    ------
-    BundleError
-        If no prediction comes out, or one is not finite (the bundle loads
-        but cannot classify).
-    """
-    # The scratch stream is not a client's: whichever shard this daemon is, it is taken.
-    scratch = Pipeline(model, replace(settings, shard_index=0, shard_count=1))
-    n = math.ceil((scratch.window + scratch.hop) * model.input_rate / model.rate) + 16
-    zeros = np.zeros((n, len(model.channels)), dtype=np.float32)
-    try:
-        preds, errors, _ = scratch.process([FrameBlock("smoke-test", 0, 0.0, zeros)])
-    except MotiondError as err:  # e.g. a graph that gives NaN latents
-        raise BundleError(f"the smoke test failed: {type(err).__name__}: {err}") from err
-    if errors:
-        raise BundleError(f"the smoke test was rejected: {errors[0].reason}: {errors[0].detail}")
-    if not preds:
-        raise BundleError(f"{n} frames of zeros gave no prediction: the bundle cannot classify")
-    bad = [p for p in preds if not (math.isfinite(p.distance) and math.isfinite(p.margin))]
-    if bad:
-        raise BundleError(f"the smoke test gave a non-finite distance ({bad[0].distance})")
-
-
-def build_pipeline(
-    config: DaemonConfig, *, clock: Callable[[], float] = time.monotonic
-) -> tuple[Recogniser, Pipeline]:
-    """Load ``config.model``, smoke-test it and build the serving pipeline.
-
-    Raises
-    ------
-    BundleError, ConfigError
-        A broken bundle, or settings that do not fit it (a window of another
-        length than the bundle's).
-    """
-    model = load_recogniser(config.model, intra_op_threads=config.intra_op_threads)
-    settings = pipeline_settings(config, model)
-    pipeline = Pipeline(model, settings, clock=clock)
-    smoke_test(model, settings)
-    return model, pipeline
-
-
-# -------------------------------------------------------------------- logging
-
-_RECORD_KEYS: Final = frozenset(
-    logging.LogRecord("", 0, "", 0, "", None, None).__dict__.keys() | {"message", "asctime"}
-)
-
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object per line: time, level, logger, message, extra fields, exception."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        out: dict[str, Any] = {
-            "time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds"),
-            "level": record.levelname.lower(),
-            "logger": record.name,
-            "message": record.getMessage(),
-        }
-        for key, value in record.__dict__.items():
-            if key not in _RECORD_KEYS and not key.startswith("_"):
-                out[key] = value
-        if record.exc_info:
-            out["exception"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str, separators=(",", ":"))
-
-
-def configure_logging(level: str, fmt: str, stream: IO[str] | None = None) -> None:
-    """Send log records of ``level`` and above to ``stream`` (stderr) as JSON or text lines."""
-    handler = logging.StreamHandler(stream or sys.stderr)
-    if fmt == "json":
-        handler.setFormatter(JsonFormatter())
-    else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler._motiond = True  # type: ignore[attr-defined]
-    root = logging.getLogger()
-    for old in list(root.handlers):
-        if getattr(old, "_motiond", False):  # ours from an earlier call; others stay
-            root.removeHandler(old)
-    root.addHandler(handler)
-    root.setLevel(level.upper())
-
-
-class _Throttle:
-    """At most one log line per key and interval; counts what it held back."""
-
-    def __init__(self, interval: float = LOG_INTERVAL) -> None:
-        self.interval = interval
-        self._last: dict[str, float] = {}
-        self._held: Counter[str] = Counter()
-
-    def allow(self, key: str) -> int | None:
-        """None: stay quiet; else the number of lines held back since the last one."""
-        now = time.monotonic()
-        if now - self._last.get(key, -math.inf) < self.interval:
-            self._held[key] += 1
-            return None
-        self._last[key] = now
-        return self._held.pop(key, 0)
-
-
-# ---------------------------------------------------------------------- batch
-
-
-@dataclass(frozen=True)
-class _Declaration:
-    """What a stream declared (channels, rate), kept to re-declare it to a reloaded model."""
-
-    channels: tuple[str, ...] | None
-    rate: float | None
-
-
-class _FlushFirst(Exception):
-    """Decoding this message needs the state the batch so far will leave (see ``_width``)."""
-
-
-@dataclass
-class _Batch:
-    """Messages received together, decoded, waiting for one pipeline call."""
-
-    messages: int = 0
-    decoded_frames: int = 0
-    blocks: list[FrameBlock] = field(default_factory=list)
-    rejected: list[IngestError] = field(default_factory=list)
-    internal_errors: int = 0
-    # stream -> perf_counter arrival of its last message in the batch (latency)
-    arrival: dict[str, float] = field(default_factory=dict)
-    # blocks that declare channels or rate, and streams whose width they may change
-    declaring: list[FrameBlock] = field(default_factory=list)
-    unsettled: set[str] = field(default_factory=set)
-    # streams whose blocks got the declarations carried over a reload
-    carried: set[str] = field(default_factory=set)
-    # decode_ingest's width callback, bound to this batch (made once, not per message)
-    width: Callable[[str], int] | None = None
-
-    def __bool__(self) -> bool:
-        return self.messages > 0
 
 
 class Server:
@@ -303,8 +131,7 @@ class Server:
         self.session = new_session_id()
         self.clock: Callable[[], float] = time.monotonic
         self.health: HealthServer | None = HealthServer(self.registry) if config.http_bind else None
-        self.model: Recogniser | None = None
-        self.pipeline: Pipeline | None = None
+        self._intake: Intake | None = None  # made by start()
         #: The endpoints the PULL socket bound (resolved ``*`` ports), and the PUB one.
         self.ingest_endpoints: list[str] = []
         self.publish_endpoint: str | None = None
@@ -315,7 +142,7 @@ class Server:
         self._hurry = threading.Event()  # a second stop signal: skip the drain
         self._reload_requested = threading.Event()
         self._reload_thread: threading.Thread | None = None
-        self._reload_result: tuple[Recogniser | None, Pipeline | None, list[str]] | None = None
+        self._reload_result: tuple[Pipeline | None, list[str]] | None = None
         self._started = False
         self._serving = False  # started completely
         self._closed = False
@@ -328,10 +155,7 @@ class Server:
         self._ingest_poller = zmq.Poller()
         self._auth: Any = None
         self._monitor: HandshakeMonitor | None = None
-        self._declared: dict[str, _Declaration] = {}
-        self._carry: dict[str, _Declaration] = {}
-        self._carry_until = 0.0
-        self._throttle = _Throttle()
+        self._errors = ThrottledLog(log)
         self._watchdog = watchdog_interval()
         self._next_watchdog = 0.0
 
@@ -351,6 +175,23 @@ class Server:
     def stopping(self) -> bool:
         """Whether :meth:`stop` was called."""
         return self._stop.is_set()
+
+    @property
+    def intake(self) -> Intake:
+        """What turns received messages into batches for :attr:`pipeline` (after :meth:`start`)."""
+        if self._intake is None:
+            raise RuntimeError("the server is not started: call start() first")
+        return self._intake
+
+    @property
+    def pipeline(self) -> Pipeline:
+        """The pipeline in use (a reload swaps it)."""
+        return self.intake.pipeline
+
+    @property
+    def model(self) -> Recogniser:
+        """The model bundle in use (the pipeline's)."""
+        return self.intake.pipeline.model
 
     # -------------------------------------------------------------- start
 
@@ -383,7 +224,13 @@ class Server:
                 raise ConfigError(
                     f"cannot serve HTTP on http_bind {config.http_bind}: {err}"
                 ) from None
-        self.model, self.pipeline = build_pipeline(config, clock=self.clock)
+        self._intake = Intake(
+            build_pipeline(config, clock=self.clock),
+            max_frames=config.max_frames_per_message,
+            max_bytes=config.max_message_bytes,
+            ttl=config.stream_ttl_seconds,
+            log_exception=self._errors.exception,
+        )
         self._set_model_metrics(self.model)
         if self.health is not None:
             self.health.beat()
@@ -517,11 +364,12 @@ class Server:
 
     def _pump(self) -> int:
         """Receive one batch without blocking, process it; returns the messages received."""
-        batch = _Batch()
+        intake = self.intake
+        batch = Batch()
         active = list(self._ingest)
         cap_frames = self.config.batch_max_frames
         received = 0
-        while active and received < MAX_BATCH_MESSAGES and batch.decoded_frames < cap_frames:
+        while active and received < MAX_BATCH_MESSAGES and batch.frames < cap_frames:
             for sock in list(active):
                 try:
                     # A Frame says whether more parts follow: getsockopt(RCVMORE) per
@@ -538,8 +386,7 @@ class Server:
                     more = sock.recv(copy=False).more
                     parts += 1
                 if parts > 1:
-                    batch.messages += 1
-                    batch.rejected.append(
+                    batch.reject(
                         IngestError(
                             UNDECODABLE,
                             f"message has {parts} ZeroMQ frames: send one msgpack map as a "
@@ -547,114 +394,11 @@ class Server:
                         )
                     )
                     continue
-                batch = self._accept(frame.bytes, arrival, batch)
+                batch = intake.add(batch, frame.bytes, arrival, self._process)
         self._process(batch)
         return received
 
-    def _accept(self, raw: bytes, arrival: float, batch: _Batch) -> _Batch:
-        """Decode one message into ``batch`` (processing the batch first when needed)."""
-        for _ in range(2):
-            if batch.width is None:
-                assert self.pipeline is not None
-                # The pipeline's own width, unless a reload's carried declarations or a
-                # declaration earlier in the batch need the checks of _width.
-                batch.width = partial(self._width, batch) if self._carry else self.pipeline.width
-            try:
-                # Finiteness is checked once per batch (_process), not per message.
-                block = decode_ingest(
-                    raw,
-                    width=batch.width,
-                    max_frames=self.config.max_frames_per_message,
-                    max_bytes=self.config.max_message_bytes,
-                    check_finite=False,
-                )
-            except _FlushFirst:
-                self._process(batch)
-                batch = _Batch()
-                continue
-            except IngestError as err:
-                batch.messages += 1
-                batch.rejected.append(self._foreign(err))
-                return batch
-            except Exception:
-                batch.messages += 1
-                batch.internal_errors += 1
-                self._log_exception("message", "unexpected error decoding a message; dropped")
-                return batch
-            # (A gap or a new rate inside one batch is the pipeline's to split.)
-            if self._carry:
-                block = self._redeclare(block, batch)
-            batch.messages += 1
-            if block.channels is not None or block.rate is not None:
-                self._declares(block, batch)
-            batch.blocks.append(block)
-            batch.decoded_frames += block.frames.shape[0]
-            batch.arrival[block.stream] = arrival
-            return batch
-        raise AssertionError("decode needed two flushes")  # pragma: no cover
-
-    def _foreign(self, err: IngestError) -> IngestError:
-        """``err``, or why its stream cannot open when it is the size error of such a stream.
-
-        A stream's first message declares its channels; refused (another shard's, or
-        beyond ``max_streams``), it leaves nothing declared, and its next messages would
-        read as ``wrong_size``: the reason to report is the refusal's.
-        """
-        assert self.pipeline is not None
-        if err.reason != WRONG_SIZE or err.stream is None:
-            return err
-        refusal = self.pipeline.refusal(err.stream)
-        if refusal is None:
-            return err
-        return IngestError(refusal[0], refusal[1], stream=err.stream, seq=err.seq)
-
-    def _width(self, batch: _Batch, stream: str) -> int:
-        """Values per frame of ``stream``'s messages that declare no channels.
-
-        A message declaring channels earlier in the batch may change the
-        stream's width, or not (the pipeline may reject it): the pipeline
-        must decide first, so the batch so far is processed (``_FlushFirst``).
-        """
-        if batch.unsettled and stream in batch.unsettled:
-            raise _FlushFirst
-        declared = self._carry.get(stream) if self._carry else None
-        if declared is not None and declared.channels is not None:
-            return len(declared.channels)
-        assert self.pipeline is not None
-        return self.pipeline.width(stream)
-
-    def _redeclare(self, block: FrameBlock, batch: _Batch) -> FrameBlock:
-        """A stream's message since a reload: what it declared before, added.
-
-        The declaration is carried until the new pipeline holds the stream
-        (:meth:`_process`): a first message it refuses must not lose it. What
-        a message declares itself replaces the carried part, for the stream's
-        later messages too.
-        """
-        old = self._carry.get(block.stream)
-        if old is None:
-            return block
-        batch.carried.add(block.stream)
-        new = _Declaration(
-            block.channels if block.channels is not None else old.channels,
-            block.rate if block.rate is not None else old.rate,
-        )
-        if new != old:
-            self._carry[block.stream] = new
-        return replace(block, channels=new.channels, rate=new.rate)
-
-    def _declares(self, block: FrameBlock, batch: _Batch) -> None:
-        """Note a block that declares channels or rate (it may change its stream's width)."""
-        assert self.pipeline is not None
-        batch.declaring.append(block)
-        if block.channels is not None and (
-            block.stream in batch.unsettled
-            or len(block.channels) != self.pipeline.width(block.stream)
-        ):
-            batch.unsettled.add(block.stream)
-            batch.width = partial(self._width, batch)
-
-    def _process(self, batch: _Batch) -> None:
+    def _process(self, batch: Batch) -> None:
         """One pipeline call for the batch; publish and count what it gave."""
         if not batch:
             return
@@ -665,7 +409,7 @@ class Server:
         try:
             for err in batch.rejected:
                 metrics.rejected(err.reason, 1, err.frames)
-                if err.reason == TOO_MANY_STREAMS:  # relabelled by _foreign
+                if err.reason == TOO_MANY_STREAMS:  # relabelled by the intake
                     metrics.refused_stream()
                 self._publish(encode_error(err.event(), session=self.session), "error")
                 if log.isEnabledFor(logging.DEBUG):
@@ -675,22 +419,13 @@ class Server:
                 metrics.rejected(err.reason, 1, err.frames)
                 self._publish(encode_error(err.event(), session=self.session), "error")
             if blocks:
-                assert self.pipeline is not None
                 preds, errors, stats = self.pipeline.process(blocks, now=self.clock())
                 accepted = stats.frames
                 self._publish_results(preds, errors, stats, batch)
-                if batch.declaring:
-                    kept = {id(b) for b in blocks}
-                    refused = {id(b) for b in batch.declaring if id(b) not in kept}
-                    refused.update(id(blocks[i]) for i in stats.refused)
-                    self._remember(batch.declaring, refused)
-                if batch.carried:
-                    held = set(self.pipeline.stream_ids())
-                    for stream in batch.carried & held:
-                        self._carry.pop(stream, None)
+                self.intake.settle(batch, blocks, stats)
         except Exception:
             metrics.internal_error("batch")
-            self._log_exception(
+            self._errors.exception(
                 "batch",
                 f"unexpected error processing a batch of {batch.messages} messages; dropped",
             )
@@ -701,10 +436,8 @@ class Server:
         preds: list[Prediction],
         errors: list[ErrorEvent],
         stats: BatchStats,
-        batch: _Batch,
+        batch: Batch,
     ) -> None:
-        assert self.model is not None
-        assert self.pipeline is not None
         metrics = self.metrics
         info = self.model.info()
         for pred in preds:
@@ -716,44 +449,8 @@ class Server:
             metrics.published_messages("motion", len(preds))
             arrival = batch.arrival
             metrics.observe_latency(published - arrival[p.stream] for p in preds)
-        for reason, count in stats.rejected.items():
-            metrics.rejected(reason, count, stats.rejected_frames[reason])
-        if stats.refused_streams:
-            metrics.refused_stream(stats.refused_streams)
-        if stats.gaps:
-            metrics.gaps(stats.gaps)
-        if stats.windows:
-            metrics.classified(stats.windows)
-        for label, count in stats.labels.items():
-            metrics.predicted(label, count)
-        for seconds, frames in zip(stats.inference_seconds, stats.inference_frames, strict=True):
-            metrics.observe_inference(seconds, frames)
+        metrics.pipeline_batch(stats)
         metrics.set_active_streams(self.pipeline.n_streams)
-
-    def _remember(self, declaring: list[FrameBlock], refused: set[int]) -> None:
-        """Keep the declarations the pipeline accepted (re-sent to a reloaded model).
-
-        ``refused`` holds the ``id`` of each declaring block that was rejected: a
-        rejected copy of an accepted message has the same stream and seq.
-        """
-        assert self.pipeline is not None
-        held: set[str] | None = None
-        for block in declaring:
-            if id(block) in refused:
-                continue
-            old = self._declared.get(block.stream)
-            new = _Declaration(
-                block.channels if block.channels is not None else (old.channels if old else None),
-                block.rate if block.rate is not None else (old.rate if old else None),
-            )
-            if new == old:
-                continue
-            if held is None:
-                held = set(self.pipeline.stream_ids())
-            if block.stream in held:
-                self._declared[block.stream] = new
-            else:
-                self._declared.pop(block.stream, None)
 
     def _publish(self, parts: list[bytes], kind: str | None) -> None:
         assert self._pub is not None
@@ -764,39 +461,24 @@ class Server:
     def _publish_status(self, state: str, extra: dict[str, Any] | None = None) -> None:
         if self._pub is None:
             return
-        model = self.model.info() if self.model is not None else None
+        model = self.model.info()
         self._publish(
             encode_status(state, session=self.session, model=model, extra=extra), "status"
         )
 
     def _evict(self, now: float) -> None:
-        assert self.pipeline is not None
         try:
-            gone = self.pipeline.evict_idle(now)
+            gone = self.intake.evict(now)
         except Exception:
             self.metrics.internal_error("batch")
-            self._log_exception("batch", "unexpected error evicting idle streams")
+            self._errors.exception("batch", "unexpected error evicting idle streams")
             return
-        for stream in gone:
-            self._declared.pop(stream, None)
         if gone:
             self.metrics.evicted("ttl", len(gone))
             log.info(
                 "forgot %d idle streams", len(gone), extra={"event": "evicted", "count": len(gone)}
             )
-        if self._carry and now > self._carry_until:
-            # Streams that did not come back within the TTL after a reload are gone.
-            for stream in self._carry:
-                self._declared.pop(stream, None)
-            self._carry.clear()
         self.metrics.set_active_streams(self.pipeline.n_streams)
-
-    def _log_exception(self, stage: str, message: str) -> None:
-        held = self._throttle.allow(stage)
-        if held is None:
-            return
-        suffix = f" ({held} more since the last report)" if held else ""
-        log.exception(message + suffix, extra={"event": "internal_error", "stage": stage})
 
     # ------------------------------------------------------------- reload
 
@@ -832,34 +514,32 @@ class Server:
                 log.info("CURVE allow-list: %d client keys", count, extra={"event": "allow_list"})
             except Exception as err:
                 problems.append(f"the CURVE allow-list was kept: {err}")
-        model = pipeline = None
+        pipeline = None
         try:
-            model, pipeline = build_pipeline(self.config, clock=self.clock)
+            pipeline = build_pipeline(self.config, clock=self.clock)
         except Exception as err:
             problems.append(f"the model was kept: {type(err).__name__}: {err}")
-        self._reload_result = (model, pipeline, problems)
+        self._reload_result = (pipeline, problems)
 
     def _finish_reload(self) -> None:
         result, self._reload_result = self._reload_result, None
-        model, pipeline, problems = result if result is not None else (None, None, ["no result"])
-        if model is not None and pipeline is not None:
-            old = self.model
-            self.model, self.pipeline = model, pipeline
+        pipeline, problems = result if result is not None else (None, ["no result"])
+        if pipeline is not None:
+            old, model = self.model, pipeline.model
             # The new pipeline holds no stream: each one restarts its windows, and
             # what it declared (channels, rate) is re-declared at its next message.
-            self._carry = dict(self._declared)
-            self._carry_until = self.clock() + self.config.stream_ttl_seconds
+            carried = self.intake.swap(pipeline, self.clock())
             self._set_model_metrics(model)
             self.metrics.set_active_streams(0)
             log.info(
                 "model %s %s replaced %s",
                 model.name,
                 model.sha256[:12],
-                old.sha256[:12] if old is not None else "-",
+                old.sha256[:12],
                 extra={
                     "event": "model_swapped",
                     "model": model.info(),
-                    "streams": len(self._carry),
+                    "streams": carried,
                 },
             )
         ok = not problems

@@ -258,3 +258,12 @@ def test_docs_document_every_setting_and_nothing_else() -> None:
         assert row[3] == format_default(setting), f"{setting.name}: default in docs"
         assert row[4] == env_var(setting), f"{setting.name}: environment variable in docs"
         assert row[5] == flag(setting), f"{setting.name}: flag in docs"
+
+
+def test_the_deployment_example_is_a_valid_configuration() -> None:
+    deploy = Path(__file__).resolve().parents[2] / "deploy"
+    config = load_config(deploy / "motiond.toml", {}, {})
+    assert config.curve
+    unit = (deploy / "motiond.service").read_text()
+    for line in ("Type=notify", "ExecReload=/bin/kill -HUP $MAINPID", "WatchdogSec="):
+        assert line in unit
