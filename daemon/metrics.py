@@ -75,34 +75,34 @@ class DaemonMetrics:
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
         self.messages_received = Counter(
-            "motiond_messages_received",
+            "motiond_messages_received_total",
             "Ingest messages received, before validation.",
             registry=registry,
         )
         self.frames_received = Counter(
-            "motiond_frames_received",
+            "motiond_frames_received_total",
             "Frames in ingest messages accepted by the decoder.",
             registry=registry,
         )
         self.messages_rejected = Counter(
-            "motiond_messages_rejected",
+            "motiond_messages_rejected_total",
             "Ingest messages rejected, by reason.",
             ["reason"],
             registry=registry,
         )
         self.frames_rejected = Counter(
-            "motiond_frames_rejected",
+            "motiond_frames_rejected_total",
             "Frames in rejected ingest messages (0 when the message could not be read), by reason.",
             ["reason"],
             registry=registry,
         )
         self.windows_classified = Counter(
-            "motiond_windows_classified",
+            "motiond_windows_classified_total",
             "Windows classified.",
             registry=registry,
         )
         self.predictions = Counter(
-            "motiond_predictions",
+            "motiond_predictions_total",
             "Predictions published, by published label (a model class or unknown).",
             ["label"],
             registry=registry,
@@ -113,24 +113,24 @@ class DaemonMetrics:
             registry=registry,
         )
         self.stream_evictions = Counter(
-            "motiond_stream_evictions",
+            "motiond_stream_evictions_total",
             "Streams forgotten, by reason (ttl: no message for stream_ttl_seconds).",
             ["reason"],
             registry=registry,
         )
         self.streams_refused = Counter(
-            "motiond_streams_refused",
+            "motiond_streams_refused_total",
             "Messages of new streams refused because max_streams were held.",
             registry=registry,
         )
         self.stream_gaps = Counter(
-            "motiond_stream_gaps",
+            "motiond_stream_gaps_total",
             "Sequence gaps in ingest streams (messages lost before the daemon); each "
             "restarts the stream's windows.",
             registry=registry,
         )
         self.internal_errors = Counter(
-            "motiond_internal_errors",
+            "motiond_internal_errors_total",
             "Unexpected exceptions caught by the server loop (a bug: see the logs), by stage.",
             ["stage"],
             registry=registry,
@@ -159,19 +159,19 @@ class DaemonMetrics:
             registry=registry,
         )
         self.reloads = Counter(
-            "motiond_reloads",
+            "motiond_reloads_total",
             "Model reloads, by result.",
             ["result"],
             registry=registry,
         )
         self.curve_handshake_failures = Counter(
-            "motiond_curve_handshake_failures",
+            "motiond_curve_handshake_failures_total",
             "Failed CURVE handshakes on ingest and publish sockets, by kind.",
             ["kind"],
             registry=registry,
         )
         self.published = Counter(
-            "motiond_published",
+            "motiond_published_total",
             "Messages published, by kind (motion, error, status).",
             ["kind"],
             registry=registry,
@@ -228,7 +228,7 @@ class DaemonMetrics:
         )
 
     def refused_stream(self, count: int = 1) -> None:
-        """Count new streams refused at ``max_streams``."""
+        """Count ``count`` messages of new streams refused at ``max_streams``."""
         self.streams_refused.inc(count)
 
     def gaps(self, count: int) -> None:
