@@ -59,8 +59,7 @@ from motiond.models.recognition import (
     window_invariants,
 )
 from motiond.models.resample import StreamResampler
-
-IntArray = NDArray[np.intp]
+from motiond.types import FloatArray, IntArray
 
 __all__ = ["MAX_STREAM_RATE", "MIN_STREAM_RATE", "BatchStats", "Pipeline", "PipelineSettings"]
 
@@ -574,7 +573,7 @@ class Pipeline:
                 return lab
         return UNKNOWN
 
-    def _project(self, feats: NDArray[np.float64], stats: BatchStats) -> NDArray[np.float64]:
+    def _project(self, feats: FloatArray, stats: BatchStats) -> FloatArray:
         step = self.settings.batch_max_frames
         parts = []
         for i in range(0, feats.shape[0], step):
@@ -629,7 +628,7 @@ class _Parts:
         self.columns.append(columns)
         self.n_frames += k
 
-    def model_order(self, width: int) -> NDArray[np.float64]:
+    def model_order(self, width: int) -> FloatArray:
         """(N, D) float64: every block's frames in the model's channel order, stacked."""
         first = self.columns[0]
         if all(c is first for c in self.columns):
