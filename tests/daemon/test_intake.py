@@ -225,3 +225,34 @@ def test_declarations_not_claimed_within_the_ttl_after_a_reload_are_dropped(
     assert set(feed.intake.declared) == {"back"}
     feed.receive([encode_ingest("gone", 1, 1 / 120, full[1:2])])
     assert feed.rejected["wrong_size"] == 1
+
+
+def test_add_flushes_the_batch_before_a_message_whose_width_a_declaration_decides(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    """Only a stream whose declared width differs from the pipeline's makes a flush, and only
+    at that stream's next message; the message then goes into a new batch."""
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    model_cols = [golf.channels.index(c) for c in load_recogniser(tiny_bundle).channels]
+    feed = Feed(tiny_bundle)
+    flushed: list[int] = []
+
+    def flush(batch: Batch) -> None:
+        flushed.append(batch.messages)
+        feed.process(batch)
+
+    declare = {"channels": list(golf.channels), "rate": 120.0}
+    batch = feed.intake.add(Batch(), encode_ingest("s", 0, 0.0, full[:1], **declare), 0.0, flush)
+    batch = feed.intake.add(batch, encode_ingest("n", 0, 0.0, full[:1, model_cols]), 0.0, flush)
+    batch = feed.intake.add(batch, encode_ingest("n", 1, 0.1, full[1:2, model_cols]), 0.0, flush)
+    assert flushed == []
+    assert (batch.messages, batch.frames, len(batch.blocks)) == (3, 3, 3)
+    after = feed.intake.add(batch, encode_ingest("s", 1, 1 / 120, full[1:2]), 0.0, flush)
+    assert flushed == [3]
+    assert after is not batch
+    assert (after.messages, len(after.blocks), after.rejected) == (1, 1, [])
+    assert after.blocks[0].frames.shape == (1, 62)
+    feed.process(after)
+    assert feed.intake.declared["s"] == Declaration(tuple(golf.channels), 120.0)
+    assert feed.rejected == Counter()
