@@ -21,7 +21,9 @@ and runs the stages over all their streams at once:
 
 A rejected block never changes any stream's state: every check happens
 before anything is written. ``motiond evaluate`` and ``motiond replay``-
-driven tests use this class directly; ``motiond serve`` wraps it in sockets.
+driven tests use this class directly; ``motiond serve`` wraps it in sockets
+(:mod:`motiond.daemon.server`), after :mod:`motiond.daemon.intake` decoded the
+blocks, and builds it with :func:`motiond.daemon.build.build_pipeline`.
 """
 
 from __future__ import annotations
@@ -57,8 +59,7 @@ from motiond.models.recognition import (
     window_invariants,
 )
 from motiond.models.resample import StreamResampler
-
-IntArray = NDArray[np.intp]
+from motiond.types import FloatArray, IntArray
 
 __all__ = ["MAX_STREAM_RATE", "MIN_STREAM_RATE", "BatchStats", "Pipeline", "PipelineSettings"]
 
@@ -572,7 +573,7 @@ class Pipeline:
                 return lab
         return UNKNOWN
 
-    def _project(self, feats: NDArray[np.float64], stats: BatchStats) -> NDArray[np.float64]:
+    def _project(self, feats: FloatArray, stats: BatchStats) -> FloatArray:
         step = self.settings.batch_max_frames
         parts = []
         for i in range(0, feats.shape[0], step):
@@ -627,7 +628,7 @@ class _Parts:
         self.columns.append(columns)
         self.n_frames += k
 
-    def model_order(self, width: int) -> NDArray[np.float64]:
+    def model_order(self, width: int) -> FloatArray:
         """(N, D) float64: every block's frames in the model's channel order, stacked."""
         first = self.columns[0]
         if all(c is first for c in self.columns):
