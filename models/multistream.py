@@ -11,11 +11,13 @@ State lives in struct-of-arrays indexed by slot:
 
 - steps 2-3 (root features, unwrapping) carry the previous frame's
   horizontal position, heading and angles, and the unwrap offsets;
-- step 4 (resampling) keeps each slot's last ``R`` feature frames in a ring
-  row ``(R, F)``, input frame ``j`` at ``j % R``, plus the number of inputs
-  seen and the next output frame number. Outputs are computed with the very
-  weights (:func:`~motiond.models.resample.output_weights`) and the very
-  ``einsum`` of :class:`~motiond.models.resample.StreamResampler`.
+- step 4 (resampling) keeps each slot's last ``R`` feature frames in a row
+  ``(R, F)`` of its rate's :class:`~motiond.models.resample.HistoryRing`,
+  input frame ``j`` at ``j % R``, plus the number of inputs seen and the next
+  output frame number. Outputs are computed with the very weights
+  (:func:`~motiond.models.resample.output_weights`, through the rate's
+  :class:`~motiond.models.resample.RateGroup`) and the very ``einsum`` of
+  :class:`~motiond.models.resample.StreamResampler`.
 
 Streams may have different input rates: slots are grouped by rate, and the
 resampling step loops over the (few) groups present in a batch. Each group
@@ -31,199 +33,42 @@ rotation goes through :func:`~motiond.models.rotation.euler_to_matrix` and
 :func:`~motiond.models.rotation.split_heading` as in the single-stream code, and
 the outputs equal a ``PreprocessStream`` fed the same per-slot chunks bit for
 bit. The default ``exact=False`` uses closed-form numpy for the rotation
-(scipy's ``Rotation`` costs ~1.4 us per frame, most of the budget); heading and
-tilts then differ by ~1e-13 deg, and the features by ~1e-12 relative.
+(:func:`~motiond.models.rotation.heading_and_tilt`; scipy's ``Rotation``
+costs ~1.4 us per frame, most of the budget); heading and tilts then differ
+by ~1e-13 deg, and the features by ~1e-12 relative.
 """
 
 from __future__ import annotations
 
 import itertools
-from fractions import Fraction
 
 import numpy as np
 from numpy.typing import NDArray
 
 from motiond.errors import MotiondError, SpecError
-from motiond.models.preprocess import Preprocessor, _is_rotation, _wrap_correction
-from motiond.models.resample import kernel_half_width, output_weights
+from motiond.models.preprocess import Preprocessor, is_rotation, wrap_correction
+from motiond.models.resample import HistoryRing, RateGroup
 from motiond.models.rotation import (
-    HEADING_SEQUENCES,
+    AXIS_INDEX,
     euler_to_matrix,
+    heading_and_tilt,
     horizontal_axes,
     rotate_about_up,
     split_heading,
 )
 from motiond.models.slots import slot_runs
+from motiond.types import BoolArray, FloatArray, IntArray
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-
-_AXIS = {"x": 0, "y": 1, "z": 2}
-#: Frames per slot that one resampling round always has ring room for.
-_MIN_ROUND = 16
 #: Size of the block of gathered resampling taps (fits in L2).
 _GATHER_BYTES = 1 << 19
-#: Largest period (in output frames) of the resampling phases kept in a table.
-_MAX_PERIOD = 4096
 
 
 class SlotError(MotiondError, ValueError):
     """A slot is out of range, not open, or already open."""
 
 
-#: A 3x3 matrix of (N,) arrays, with exact 0.0 and 1.0 constants where those are known.
-_Matrix = list[list[FloatArray | float]]
-
-
-def _elementary(axis: int, cos: FloatArray, sin: FloatArray) -> _Matrix:
-    """Right-handed rotations about world ``axis`` (0, 1, 2), as a :data:`_Matrix`."""
-    m: _Matrix = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    m[axis][axis] = 1.0
-    m[i][i] = m[j][j] = cos
-    m[i][j] = -sin
-    m[j][i] = sin
-    return m
-
-
-def _product(a: _Matrix, b: _Matrix, entries: list[tuple[int, int]]) -> _Matrix:
-    """Entries ``(row, col)`` of ``a @ b``, skipping the products by known 0 and 1.
-
-    A (N, 3, 3) ``matmul`` of stacked 3x3 matrices costs ~100 us for 1000 frames;
-    the few products that are not by 0 or 1 cost a tenth of that.
-    """
-    out: _Matrix = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    for r, c in entries:
-        total: FloatArray | float = 0.0
-        for k in range(3):
-            x, y = a[r][k], b[k][c]
-            if (isinstance(x, float) and x == 0.0) or (isinstance(y, float) and y == 0.0):
-                continue
-            if isinstance(x, float) and x == 1.0:
-                term = y
-            elif isinstance(y, float) and y == 1.0:
-                term = x
-            else:
-                term = x * y
-            total = term if isinstance(total, float) and total == 0.0 else total + term
-        out[r][c] = total
-    return out
-
-
-def heading_and_tilt(
-    angles_deg: FloatArray, order: str, up_axis: str
-) -> tuple[FloatArray, FloatArray]:
-    """Closed-form ``split_heading(euler_to_matrix(angles_deg, order), up_axis)``.
-
-    Parameters
-    ----------
-    angles_deg : (N, 3) float array
-        Extrinsic Euler angles in degrees, in application order ``order``.
-    order : str
-        E.g. ``"xyz"`` for ``R = Rz @ Ry @ Rx``.
-    up_axis : {"y", "z", "x"}
-
-    Returns
-    -------
-    heading : (N,) float array
-        Degrees in [-180, 180].
-    tilt : (N, 2) float array
-        Degrees. Both agree with the scipy path to ~1e-12 deg away from the
-        tilt singularity (body's last axis vertical).
-    """
-    n = angles_deg.shape[0]
-    rad = np.deg2rad(np.asarray(angles_deg, dtype=np.float64).T.reshape(3, n))
-    cos, sin = np.cos(rad), np.sin(rad)
-    first, second, third = (_AXIS[a] for a in order.lower())
-    everything = [(r, c) for r in range(3) for c in range(3)]
-    inner = _product(
-        _elementary(second, cos[1], sin[1]), _elementary(first, cos[0], sin[0]), everything
-    )
-    # Intrinsic (i, j, k) = HEADING_SEQUENCES[up]: R = R_i(h) R_j(a) R_k(b). The
-    # textbook Tait-Bryan solution, with e = +1 for a cyclic (i, j, k).
-    i, j, k = (_AXIS[a] for a in HEADING_SEQUENCES[up_axis].lower())
-    e = 1.0 if (j - i) % 3 == 1 else -1.0
-    rot = _product(
-        _elementary(third, cos[2], sin[2]), inner, [(i, i), (i, j), (i, k), (j, k), (k, k)]
-    )
-    r_ii, r_ij, r_ik, r_jk, r_kk = (
-        np.broadcast_to(rot[r][c], (n,)) for r, c in ((i, i), (i, j), (i, k), (j, k), (k, k))
-    )
-    heading = np.rad2deg(np.arctan2(-e * r_jk, r_kk))
-    tilt = np.empty((n, 2))
-    np.arctan2(e * r_ik, np.hypot(r_ii, r_ij), out=tilt[:, 0])
-    np.arctan2(-e * r_ij, r_ii, out=tilt[:, 1])
-    return heading, np.rad2deg(tilt, out=tilt)
-
-
-class _Ring:
-    """The resampling history of one rate group's slots.
-
-    Row ``r`` holds its slot's last R feature frames, input frame ``j`` at
-    ``j % R``; R is a power of two of at least ``2 * half + _MIN_ROUND``, so a
-    round of up to ``room`` frames per slot never overwrites a tap it reads.
-    """
-
-    def __init__(self, half: int, width: int) -> None:
-        self.size = 1 << (2 * half + _MIN_ROUND - 1).bit_length()
-        self.room = self.size - 2 * half
-        self.data: FloatArray = np.zeros((0, self.size, width))
-        self.free: list[int] = []
-
-    def take(self) -> int:
-        """A free row (doubling the rows when none is left)."""
-        if not self.free:
-            old = self.data.shape[0]
-            data = np.zeros((max(16, 2 * old), *self.data.shape[1:]))
-            data[:old] = self.data
-            self.data = data
-            self.free = list(range(data.shape[0] - 1, old - 1, -1))
-        return self.free.pop()
-
-
-class _RateGroup:
-    """Resampling constants of one input rate into the spec's rate."""
-
-    def __init__(self, rate_in: float, rate_out: float) -> None:
-        self.rate_in = rate_in
-        self.rate_out = rate_out
-        self.identity = rate_in == rate_out  # as StreamResampler.identity_
-        self.half = 0 if self.identity else kernel_half_width(rate_in, rate_out)
-        self.taps = np.arange(-self.half, self.half + 1, dtype=np.int64)
-        self.ratio = rate_in / rate_out
-        self.period = 0
-        self.table: FloatArray | None = None
-        if not self.identity:
-            # When n * ratio is exact in floating point (a dyadic ratio with a small
-            # numerator: 120/40, 100/40, 30/40, ...), the weights of output n depend on
-            # n % period alone, bit for bit: look them up instead of evaluating the
-            # Kaiser window per output.
-            frac = Fraction(self.ratio)
-            if frac.denominator <= _MAX_PERIOD and frac.numerator < 2**20:
-                self.period = frac.denominator
-                n = np.arange(self.period, dtype=np.int64)
-                self.table = output_weights(n, rate_in, rate_out)[1]
-
-    def n_outputs(self, n_in: IntArray) -> IntArray:
-        """``resample.n_output_frames`` for an array of input counts (0 where <= 0)."""
-        # Same float operations, in the same order, as the scalar function.
-        stop = np.floor((n_in - 1) * self.rate_out / self.rate_in + 1e-9).astype(np.int64) + 1
-        out: IntArray = np.where(n_in > 0, stop, 0)
-        return out
-
-    def weights(self, n: IntArray) -> tuple[IntArray, FloatArray]:
-        """``resample.output_weights(n, rate_in, rate_out)``: (N, K) indices and weights."""
-        if self.table is None:
-            return output_weights(n, self.rate_in, self.rate_out)
-        centre = n.astype(np.float64) * self.ratio
-        base = np.floor(centre + 1e-9).astype(np.int64)
-        index: IntArray = base[:, None] + self.taps[None, :]
-        weight: FloatArray = self.table[n % self.period]
-        return index, weight
-
-
 def _previous(
-    values: FloatArray, state: FloatArray, starts: IntArray, fresh: NDArray[np.bool_]
+    values: FloatArray, state: FloatArray, starts: IntArray, fresh: BoolArray
 ) -> FloatArray:
     """Each row's previous row of the same slot in a slot-sorted batch.
 
@@ -293,7 +138,7 @@ class MultiStreamPreprocessor:
         self._width = len(spec.feature_names_)
         n_root = spec.n_root_inputs
         rotation = np.array(
-            [i for i, c in enumerate(spec.input_channels_) if i >= n_root and _is_rotation(c)],
+            [i for i, c in enumerate(spec.input_channels_) if i >= n_root and is_rotation(c)],
             dtype=np.intp,
         )
         # Feature columns: root features first, then the non-root inputs (as PreprocessStream).
@@ -308,29 +153,29 @@ class MultiStreamPreprocessor:
         self._n_angles = int(cols.size)
         # Most specs unwrap a contiguous run of columns: a slice spares two copies.
         contiguous = cols.size > 0 and np.array_equal(cols, np.arange(cols[0], cols[-1] + 1))
-        self._unwrap_cols: slice | NDArray[np.intp] = (
+        self._unwrap_cols: slice | IntArray = (
             slice(int(cols[0]), int(cols[-1]) + 1) if contiguous else cols
         )
         up = spec.up_axis_
         u, v = horizontal_axes(up)
-        self._up = _AXIS[up]
-        self._horizontal = np.array([_AXIS[u], _AXIS[v]], dtype=np.intp)
+        self._up = AXIS_INDEX[up]
+        self._horizontal = np.array([AXIS_INDEX[u], AXIS_INDEX[v]], dtype=np.intp)
         n_angles = self._n_angles
 
         self._capacity = int(capacity)
         cap = self._capacity
-        self._group = np.full(cap, -1, dtype=np.int64)  # rate group of a slot; -1: closed
+        self._group = np.full(cap, -1, dtype=np.intp)  # rate group of a slot; -1: closed
         self._rate = np.zeros(cap)
-        self._n_in = np.zeros(cap, dtype=np.int64)  # inputs since open/reset
-        self._next_out = np.zeros(cap, dtype=np.int64)  # next output frame number
+        self._n_in = np.zeros(cap, dtype=np.intp)  # inputs since open/reset
+        self._next_out = np.zeros(cap, dtype=np.intp)  # next output frame number
         self._prev_horizontal = np.zeros((cap, 2))
         self._prev_heading = np.zeros(cap)
         self._prev_angles = np.zeros((cap, n_angles))
         self._offsets = np.zeros((cap, n_angles))
-        self._row = np.full(cap, -1, dtype=np.int64)  # a slot's row in its group's ring
+        self._row = np.full(cap, -1, dtype=np.intp)  # a slot's row in its group's ring
         # Rate groups by index (None: ended, the index free); rings None for identity.
-        self._groups: list[_RateGroup | None] = []
-        self._rings: list[_Ring | None] = []
+        self._groups: list[RateGroup | None] = []
+        self._rings: list[HistoryRing | None] = []
         self._members: list[int] = []
         self._group_of_rate: dict[float, int] = {}
         self._room: int | None = None  # the smallest ring's room; None: no ring
@@ -376,7 +221,7 @@ class MultiStreamPreprocessor:
         group = self._group_of_rate.get(rate)
         created = group is None
         if group is None:
-            group = self._new_group(_RateGroup(rate, self.spec.rate_))  # checks the rate
+            group = self._new_group(RateGroup(rate, self.spec.rate_))  # checks the rate
         try:
             if slot >= self._capacity:
                 capacity = self._capacity
@@ -394,8 +239,8 @@ class MultiStreamPreprocessor:
         self._rate[slot] = rate
         self.reset(slot)
 
-    def _new_group(self, new: _RateGroup) -> int:
-        ring = None if new.identity else _Ring(new.half, self._width)
+    def _new_group(self, new: RateGroup) -> int:
+        ring = None if new.identity else HistoryRing(new.half, self._width)
         if None in self._groups:
             group = self._groups.index(None)
             self._groups[group], self._rings[group] = new, ring
@@ -416,7 +261,7 @@ class MultiStreamPreprocessor:
         """Distinct input rates of the open slots."""
         return len(self._group_of_rate)
 
-    def _group_of(self, slot: int) -> tuple[_RateGroup, _Ring | None]:
+    def _group_of(self, slot: int) -> tuple[RateGroup, HistoryRing | None]:
         g = int(self._group[slot])
         group = self._groups[g]
         assert group is not None  # an open slot's group is live
@@ -465,15 +310,15 @@ class MultiStreamPreprocessor:
             out[: a.shape[0]] = a
             return out
 
-        self._group = grown(self._group, -1).astype(np.int64, copy=False)
+        self._group = grown(self._group, -1).astype(np.intp, copy=False)
         self._rate = grown(self._rate).astype(np.float64, copy=False)
-        self._n_in = grown(self._n_in).astype(np.int64, copy=False)
-        self._next_out = grown(self._next_out).astype(np.int64, copy=False)
+        self._n_in = grown(self._n_in).astype(np.intp, copy=False)
+        self._next_out = grown(self._next_out).astype(np.intp, copy=False)
         self._prev_horizontal = grown(self._prev_horizontal).astype(np.float64, copy=False)
         self._prev_heading = grown(self._prev_heading).astype(np.float64, copy=False)
         self._prev_angles = grown(self._prev_angles).astype(np.float64, copy=False)
         self._offsets = grown(self._offsets).astype(np.float64, copy=False)
-        self._row = grown(self._row, -1).astype(np.int64, copy=False)
+        self._row = grown(self._row, -1).astype(np.intp, copy=False)
         self._capacity = capacity
 
     # ------------------------------------------------------------------ streaming
@@ -510,7 +355,7 @@ class MultiStreamPreprocessor:
                 f"channels), got shapes {slots.shape} and {raw.shape}"
             )
         if slots.shape[0] == 0:
-            return np.empty(0, dtype=np.int64), np.empty((0, self._width))
+            return np.empty(0, dtype=np.intp), np.empty((0, self._width))
         if slots.dtype.kind not in "iu":
             raise SlotError(f"slots must be integers, got dtype {slots.dtype}")
         lo, hi = int(slots.min()), int(slots.max())
@@ -518,7 +363,7 @@ class MultiStreamPreprocessor:
             bad = [int(s) for s in np.unique(slots) if not self.is_open(int(s))]
             raise SlotError(f"slots {bad[:10]} are not open")
 
-        s = slots.astype(np.int64, copy=False)
+        s = slots.astype(np.intp, copy=False)
         if s.shape[0] > 1 and not bool(np.all(s[1:] >= s[:-1])):
             order = np.argsort(s, kind="stable")  # slot-major, arrival order within a slot
             s, raw = s[order], raw[order]
@@ -555,7 +400,7 @@ class MultiStreamPreprocessor:
         n_in = self._n_in[slot : slot + 1]
         if ring is None or n_in[0] == 0:
             return np.empty((0, self._width))
-        su = np.array([slot], dtype=np.int64)
+        su = np.array([slot], dtype=np.intp)
         _, frames = self._emit(group, ring, su, group.n_outputs(n_in), last=n_in - 1)
         return self._finish(frames)
 
@@ -600,14 +445,14 @@ class MultiStreamPreprocessor:
                 out[:, 1:3] = rotate_about_up(velocity, -heading, spec.up_axis_)
                 prev_heading = _previous(heading, self._prev_heading[su], starts, fresh)
                 turn = heading - prev_heading
-                out[:, 3] = (turn + _wrap_correction(turn)) * rate
+                out[:, 3] = (turn + wrap_correction(turn)) * rate
                 self._prev_horizontal[su] = horizontal[last]
                 self._prev_heading[su] = heading[last]
         cols = self._unwrap_cols
         if self._n_angles:
             angles = out[:, cols]
             prev = _previous(angles, self._prev_angles[su], starts, fresh)
-            correction = _wrap_correction(angles - prev)
+            correction = wrap_correction(angles - prev)
             offsets = self._offsets[su]
             if su.shape[0] < s.shape[0]:
                 # Segmented cumsum. Corrections are multiples of 360, so these sums and
@@ -657,7 +502,7 @@ class MultiStreamPreprocessor:
         for g in present.tolist():
             group, ring = self._groups[g], self._rings[g]
             assert group is not None
-            rows: slice | NDArray[np.bool_]
+            rows: slice | BoolArray
             if present.shape[0] == 1:
                 rows, sub_su, sub_after = slice(None), su, n_after
             else:
@@ -682,7 +527,12 @@ class MultiStreamPreprocessor:
         return np.concatenate(slot_parts), np.concatenate(frame_parts)
 
     def _emit(
-        self, group: _RateGroup, ring: _Ring, su: IntArray, stop: IntArray, last: IntArray | None
+        self,
+        group: RateGroup,
+        ring: HistoryRing,
+        su: IntArray,
+        stop: IntArray,
+        last: IntArray | None,
     ) -> tuple[IntArray, FloatArray]:
         """Output frames ``next_out[su] .. stop - 1`` of slots ``su`` (one rate group).
 
@@ -693,7 +543,7 @@ class MultiStreamPreprocessor:
         count = np.maximum(stop - first, 0)
         total = int(count.sum())
         if total == 0:
-            return np.empty(0, dtype=np.int64), np.empty((0, self._width))
+            return np.empty(0, dtype=np.intp), np.empty((0, self._width))
         self._next_out[su] = first + count
         offset = np.cumsum(count) - count
         n = np.repeat(first - offset, count) + np.arange(total)

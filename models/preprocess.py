@@ -38,7 +38,6 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from motiond.errors import NotFittedError, SpecError
 from motiond.models.motion import Motion, split_channel
@@ -50,8 +49,7 @@ from motiond.models.rotation import (
     rotate_about_up,
     split_heading,
 )
-
-FloatArray = NDArray[np.float64]
+from motiond.types import FloatArray
 
 SPEC_VERSION = 1
 #: Joints left out by default: the paper's 50 DOFs of CMU data.
@@ -71,13 +69,26 @@ RootMode = Literal["velocity", "drop", "raw"]
 ScaleMode = Literal["std"] | None
 
 
-def _wrap_correction(step: FloatArray) -> FloatArray:
-    """Multiples of 360 that bring each step to within 180 deg."""
+def wrap_correction(step: FloatArray) -> FloatArray:
+    """Multiples of 360 that bring each angle step to within 180 deg (step 3).
+
+    Parameters
+    ----------
+    step : (...) float array
+        Differences of consecutive angles, in degrees.
+
+    Returns
+    -------
+    (...) float array
+        ``-360 * round(step / 360)``: adding it to ``step`` leaves a step in
+        [-180, 180].
+    """
     correction: FloatArray = -360.0 * np.round(step / 360.0)
     return correction
 
 
-def _is_rotation(name: str) -> bool:
+def is_rotation(name: str) -> bool:
+    """Whether channel ``name`` (``joint.axis``) is a rotation (``rx``, ``ry``, ``rz``)."""
     return split_channel(name)[1] in ("rx", "ry", "rz")
 
 
@@ -396,9 +407,7 @@ class PreprocessStream:
         self.normalize = normalize
         n_in = len(spec.input_channels_)
         n_root = spec.n_root_inputs
-        rotation = [
-            i for i, c in enumerate(spec.input_channels_) if i >= n_root and _is_rotation(c)
-        ]
+        rotation = [i for i, c in enumerate(spec.input_channels_) if i >= n_root and is_rotation(c)]
         self._n_root = n_root
         self._n_in = n_in
         self._rotation_cols = np.array(rotation, dtype=np.intp)
@@ -432,7 +441,7 @@ class PreprocessStream:
         velocity = np.diff(horizontal, axis=0, prepend=prev_h) * self.frame_rate
         velocity = rotate_about_up(velocity, -heading, up)
         turn = np.diff(heading, prepend=prev_heading)
-        yaw_rate = (turn + _wrap_correction(turn)) * self.frame_rate
+        yaw_rate = (turn + wrap_correction(turn)) * self.frame_rate
         st.prev_horizontal = horizontal[-1:].copy()
         st.prev_heading = float(heading[-1])
         return np.column_stack([height, velocity, yaw_rate, tilt])
@@ -442,7 +451,7 @@ class PreprocessStream:
         st = self._state
         prev = angles[:1] if st.prev_angles is None else st.prev_angles
         offsets = np.zeros(angles.shape[1]) if st.offsets is None else st.offsets
-        correction = np.cumsum(_wrap_correction(np.diff(angles, axis=0, prepend=prev)), axis=0)
+        correction = np.cumsum(wrap_correction(np.diff(angles, axis=0, prepend=prev)), axis=0)
         out: FloatArray = angles + offsets + correction
         st.prev_angles = angles[-1:].copy()
         st.offsets = offsets + correction[-1]

@@ -8,18 +8,37 @@ constant signal stays exactly constant. Past either end the edge frame is
 repeated. The batch form (:func:`resample`) and the streaming form
 (:class:`StreamResampler`) use the same weights, so a stream resampled frame by
 frame equals the batch result.
+
+The daemon resamples many streams at once
+(:class:`~motiond.models.multistream.MultiStreamPreprocessor`) with two pieces
+from here: :class:`RateGroup`, the constants of one input rate (the same
+weights again, from a table when they repeat), and :class:`HistoryRing`, the
+recent input frames of the streams of one rate.
 """
 
 from __future__ import annotations
 
 import math
+from fractions import Fraction
+from typing import Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from motiond.errors import SpecError
+from motiond.types import FloatArray, IntArray
 
-FloatArray = NDArray[np.float64]
+__all__ = [
+    "CUTOFF",
+    "KAISER_BETA",
+    "ZERO_CROSSINGS",
+    "HistoryRing",
+    "RateGroup",
+    "StreamResampler",
+    "kernel_half_width",
+    "n_output_frames",
+    "output_weights",
+    "resample",
+]
 
 #: Pass band edge as a fraction of the lower Nyquist rate.
 CUTOFF = 0.8
@@ -28,6 +47,11 @@ ZERO_CROSSINGS = 5
 #: Kaiser window shape. With these settings, 120 -> 40 Hz passes 10 Hz at 0.998
 #: and 25 Hz (which would alias to 15 Hz) at 6e-4.
 KAISER_BETA = 6.0
+
+#: Frames per slot that one round of a :class:`HistoryRing` always has room for.
+_MIN_ROUND: Final = 16
+#: Largest period (in output frames) of the resampling phases kept in a table.
+_MAX_PERIOD: Final = 4096
 
 
 def _check_rates(rate_in: float, rate_out: float) -> None:
@@ -51,9 +75,7 @@ def n_output_frames(n_in: int, rate_in: float, rate_out: float) -> int:
     return math.floor((n_in - 1) * rate_out / rate_in + 1e-9) + 1
 
 
-def output_weights(
-    n: NDArray[np.int64], rate_in: float, rate_out: float
-) -> tuple[NDArray[np.int64], FloatArray]:
+def output_weights(n: IntArray, rate_in: float, rate_out: float) -> tuple[IntArray, FloatArray]:
     """Input indices and weights of output frames ``n``.
 
     Parameters
@@ -72,8 +94,8 @@ def output_weights(
     fc = CUTOFF * 0.5 * min(rate_in, rate_out)
     half = kernel_half_width(rate_in, rate_out)
     centre = np.asarray(n, dtype=np.float64) * (rate_in / rate_out)
-    base = np.floor(centre + 1e-9).astype(np.int64)
-    index = base[:, None] + np.arange(-half, half + 1, dtype=np.int64)[None, :]
+    base = np.floor(centre + 1e-9).astype(np.intp)
+    index = base[:, None] + np.arange(-half, half + 1, dtype=np.intp)[None, :]
     t = (centre[:, None] - index) / rate_in  # seconds from each tap to the output instant
     x = t / (ZERO_CROSSINGS / (2.0 * fc))
     window = np.where(
@@ -107,7 +129,7 @@ def resample(frames: FloatArray, rate_in: float, rate_out: float) -> FloatArray:
         return frames.copy()
     n_in = frames.shape[0]
     n_out = n_output_frames(n_in, rate_in, rate_out)
-    index, weight = output_weights(np.arange(n_out, dtype=np.int64), rate_in, rate_out)
+    index, weight = output_weights(np.arange(n_out, dtype=np.intp), rate_in, rate_out)
     rows = np.repeat(np.arange(n_out), index.shape[1])
     # Summing duplicates of clamped indices is the edge-repeat padding.
     matrix = sparse.csr_matrix(
@@ -155,7 +177,7 @@ class StreamResampler:
         stop = (
             n_output_frames(last_input + 1, self.rate_in, self.rate_out) if last_input >= 0 else 0
         )
-        n = np.arange(self._next_out, max(stop, self._next_out), dtype=np.int64)
+        n = np.arange(self._next_out, max(stop, self._next_out), dtype=np.intp)
         if n.size == 0:
             return np.empty((0, self.n_channels))
         index, weight = output_weights(n, self.rate_in, self.rate_out)
@@ -188,3 +210,104 @@ class StreamResampler:
         if self.identity_:
             return np.empty((0, self.n_channels))
         return self._emit(self._n_in - 1)
+
+
+class HistoryRing:
+    """The recent input frames of the slots of one rate group, one row per slot.
+
+    Row ``r`` holds its slot's last R feature frames, input frame ``j`` at
+    ``j % R``; R is a power of two of at least ``2 * half + _MIN_ROUND``, so a
+    round of up to ``room`` frames per slot never overwrites a tap it reads.
+
+    Parameters
+    ----------
+    half : int
+        The rate's :func:`kernel_half_width`.
+    width : int
+        F, values per frame.
+
+    Attributes
+    ----------
+    size : int
+        R, frames per row.
+    room : int
+        Frames per slot one round may write: ``R - 2 * half``.
+    data : (rows, R, F) float array
+    free : list of int
+        Rows no slot holds.
+    """
+
+    def __init__(self, half: int, width: int) -> None:
+        self.size = 1 << (2 * half + _MIN_ROUND - 1).bit_length()
+        self.room = self.size - 2 * half
+        self.data: FloatArray = np.zeros((0, self.size, width))
+        self.free: list[int] = []
+
+    def take(self) -> int:
+        """A free row (doubling the rows when none is left)."""
+        if not self.free:
+            old = self.data.shape[0]
+            data = np.zeros((max(16, 2 * old), *self.data.shape[1:]))
+            data[:old] = self.data
+            self.data = data
+            self.free = list(range(data.shape[0] - 1, old - 1, -1))
+        return self.free.pop()
+
+
+class RateGroup:
+    """Resampling constants of one input rate into another, for arrays of outputs.
+
+    Parameters
+    ----------
+    rate_in, rate_out : float
+        Frame rates in Hz.
+
+    Attributes
+    ----------
+    identity : bool
+        The rates are equal (as ``StreamResampler.identity_``).
+    half : int
+        :func:`kernel_half_width` (0 for identity).
+    period : int
+        Outputs after which the weights repeat bit for bit, 0 when they do not
+        (or the period is too long to tabulate).
+    table : (period, K) float array or None
+        The weights of outputs ``0 .. period - 1``.
+    """
+
+    def __init__(self, rate_in: float, rate_out: float) -> None:
+        self.rate_in = rate_in
+        self.rate_out = rate_out
+        self.identity = rate_in == rate_out  # as StreamResampler.identity_
+        self.half = 0 if self.identity else kernel_half_width(rate_in, rate_out)
+        self.taps = np.arange(-self.half, self.half + 1, dtype=np.intp)
+        self.ratio = rate_in / rate_out
+        self.period = 0
+        self.table: FloatArray | None = None
+        if not self.identity:
+            # When n * ratio is exact in floating point (a dyadic ratio with a small
+            # numerator: 120/40, 100/40, 30/40, ...), the weights of output n depend on
+            # n % period alone, bit for bit: look them up instead of evaluating the
+            # Kaiser window per output.
+            frac = Fraction(self.ratio)
+            if frac.denominator <= _MAX_PERIOD and frac.numerator < 2**20:
+                self.period = frac.denominator
+                n = np.arange(self.period, dtype=np.intp)
+                self.table = output_weights(n, rate_in, rate_out)[1]
+
+    def n_outputs(self, n_in: IntArray) -> IntArray:
+        """:func:`n_output_frames` for an array of input counts (0 where <= 0)."""
+        # Same float operations, in the same order, as the scalar function.
+        stop = np.floor((n_in - 1) * self.rate_out / self.rate_in + 1e-9).astype(np.intp) + 1
+        out: IntArray = np.where(n_in > 0, stop, 0)
+        return out
+
+    def weights(self, n: IntArray) -> tuple[IntArray, FloatArray]:
+        """``output_weights(n, rate_in, rate_out)``: (N, K) indices and weights."""
+        if self.table is None:
+            return output_weights(n, self.rate_in, self.rate_out)
+        centre = n.astype(np.float64) * self.ratio
+        base = np.floor(centre + 1e-9).astype(np.intp)
+        index: IntArray = base[:, None] + self.taps[None, :]
+        weight: FloatArray = self.table[n % self.period]
+        return index, weight

@@ -11,10 +11,8 @@ from hypothesis import strategies as st
 from synthetic import walking_in_circles
 
 from motiond.errors import SpecError
-from motiond.models.multistream import MultiStreamPreprocessor, SlotError, _RateGroup
+from motiond.models.multistream import MultiStreamPreprocessor, SlotError
 from motiond.models.preprocess import Preprocessor, PreprocessStream
-from motiond.models.resample import n_output_frames, output_weights
-from motiond.models.rotation import euler_to_matrix, split_heading
 
 RATES = [120.0, 100.0, 60.0, 40.0, 30.0]
 #: (root, unwrap, normalize, scale)
@@ -266,41 +264,6 @@ def test_whole_motion_equals_transform() -> None:
     assert got.shape == (120, len(spec.feature_names_))
 
 
-# ---------------------------------------------------------------- the pieces
-
-
-@pytest.mark.parametrize("order", ["xyz", "zyx", "yxz", "xzy"])
-@pytest.mark.parametrize("up", ["y", "z", "x"])
-def test_closed_form_heading_equals_scipy(order: str, up: str) -> None:
-    from motiond.models.multistream import heading_and_tilt
-
-    angles = np.random.default_rng(0).uniform(-180.0, 180.0, size=(2000, 3))
-    heading, tilt = heading_and_tilt(angles, order, up)
-    want_heading, want_tilt = split_heading(euler_to_matrix(angles, order), up)
-    ok = np.abs(want_tilt[:, 0]) < 89.0  # away from the tilt singularity
-    turn = (heading - want_heading + 180.0) % 360.0 - 180.0
-    np.testing.assert_allclose(turn[ok], 0.0, atol=1e-10)
-    np.testing.assert_allclose(tilt[ok], want_tilt[ok], atol=1e-10)
-
-
-@pytest.mark.parametrize("rate_in", [*RATES, 59.94, 44.1, 7.0])
-def test_rate_group_equals_the_resampler_functions(rate_in: float) -> None:
-    group = _RateGroup(rate_in, 40.0)
-    if rate_in == 40.0:
-        assert group.identity
-        assert group.half == 0
-        return
-    n_in = np.arange(-3, 5000, dtype=np.int64)
-    want = [n_output_frames(int(n), rate_in, 40.0) for n in n_in]
-    np.testing.assert_array_equal(group.n_outputs(n_in), want)
-    for n in (np.arange(50), np.arange(10**9, 10**9 + 50), np.array([7, 3, 3, 0, 123456789])):
-        index, weight = group.weights(n.astype(np.int64))
-        want_index, want_weight = output_weights(n, rate_in, 40.0)
-        np.testing.assert_array_equal(index, want_index)
-        np.testing.assert_array_equal(weight, want_weight)  # bit for bit, table or not
-    assert (group.table is not None) == (rate_in in RATES)
-
-
 # ---------------------------------------------------------------- slots and errors
 
 
@@ -379,7 +342,7 @@ def test_cmu_streams_equal_transform(cmu_motions, root: str, normalize: bool) ->
 
 
 def test_a_failed_open_leaves_no_rate_group(monkeypatch: pytest.MonkeyPatch) -> None:
-    from motiond.models import multistream
+    from motiond.models import resample
 
     ms = MultiStreamPreprocessor(_spec("velocity", True, None))
     ms.open(0, 120.0)
@@ -387,7 +350,7 @@ def test_a_failed_open_leaves_no_rate_group(monkeypatch: pytest.MonkeyPatch) -> 
     def no_memory(self: object) -> int:
         raise MemoryError
 
-    monkeypatch.setattr(multistream._Ring, "take", no_memory)
+    monkeypatch.setattr(resample.HistoryRing, "take", no_memory)
     with pytest.raises(MemoryError):
         ms.open(1, 60.0)
     assert ms.n_rate_groups == 1

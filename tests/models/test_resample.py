@@ -1,4 +1,4 @@
-"""Anti-aliased resampling, batch and streaming."""
+"""Anti-aliased resampling: batch, streaming, and the many-stream pieces."""
 
 from __future__ import annotations
 
@@ -8,7 +8,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from motiond.errors import SpecError
-from motiond.models.resample import StreamResampler, n_output_frames, resample
+from motiond.models.resample import (
+    HistoryRing,
+    RateGroup,
+    StreamResampler,
+    kernel_half_width,
+    n_output_frames,
+    output_weights,
+    resample,
+)
 
 RATE_PAIRS = [
     (120.0, 40.0),
@@ -104,3 +112,47 @@ def test_stream_memory_is_bounded() -> None:
 def test_bad_rates_are_reported() -> None:
     with pytest.raises(SpecError, match="positive frame rate"):
         resample(np.zeros((3, 1)), 0.0, 40.0)
+
+
+# ---------------------------------------------------------------- many streams
+
+#: Input rates into 40 Hz whose weights repeat with a short period (tabulated).
+TABLE_RATES = [120.0, 100.0, 60.0, 40.0, 30.0]
+
+
+@pytest.mark.parametrize("rate_in", [*TABLE_RATES, 59.94, 44.1, 7.0])
+def test_rate_group_equals_the_resampler_functions(rate_in: float) -> None:
+    group = RateGroup(rate_in, 40.0)
+    if rate_in == 40.0:
+        assert group.identity
+        assert group.half == 0
+        return
+    n_in = np.arange(-3, 5000, dtype=np.int64)
+    want = [n_output_frames(int(n), rate_in, 40.0) for n in n_in]
+    np.testing.assert_array_equal(group.n_outputs(n_in), want)
+    for n in (np.arange(50), np.arange(10**9, 10**9 + 50), np.array([7, 3, 3, 0, 123456789])):
+        index, weight = group.weights(n.astype(np.int64))
+        want_index, want_weight = output_weights(n, rate_in, 40.0)
+        np.testing.assert_array_equal(index, want_index)
+        np.testing.assert_array_equal(weight, want_weight)  # bit for bit, table or not
+    assert (group.table is not None) == (rate_in in TABLE_RATES)
+
+
+@pytest.mark.parametrize("rate_in", [120.0, 30.0, 7.0])
+def test_history_ring_sizes_and_rows(rate_in: float) -> None:
+    half = kernel_half_width(rate_in, 40.0)
+    ring = HistoryRing(half, 5)
+    # A power of two with room for a round of at least 16 frames past both kernel halves.
+    assert ring.size & (ring.size - 1) == 0
+    assert ring.size >= 2 * half + 16 > ring.size // 2
+    assert ring.room == ring.size - 2 * half
+    assert ring.data.shape == (0, ring.size, 5)
+    rows = [ring.take() for _ in range(16)]
+    assert rows == list(range(16))
+    ring.data[3] = 7.0
+    assert ring.take() == 16  # no free row left: the rows double, the data stay
+    assert ring.data.shape == (32, ring.size, 5)
+    np.testing.assert_array_equal(ring.data[3], 7.0)
+    assert not ring.data[16:].any()
+    ring.free.append(3)  # a slot gave its row back
+    assert ring.take() == 3

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from motiond.errors import SpecError
 from motiond.models.rotation import (
     euler_to_matrix,
+    heading_and_tilt,
     horizontal_axes,
     matrix_to_euler,
     rotate_about_up,
@@ -78,3 +79,19 @@ def test_bad_order_and_axis_are_reported() -> None:
         euler_to_matrix(np.zeros((1, 3)), "xxz")
     with pytest.raises(SpecError, match="up_axis"):
         split_heading(np.eye(3)[None], "w")
+    with pytest.raises(SpecError, match="x, y and z once each"):
+        heading_and_tilt(np.zeros((1, 3)), "xyy", "y")
+    with pytest.raises(SpecError, match="up_axis"):
+        heading_and_tilt(np.zeros((1, 3)), "xyz", "w")
+
+
+@pytest.mark.parametrize("order", ["xyz", "zyx", "yxz", "xzy"])
+@pytest.mark.parametrize("up", ["y", "z", "x"])
+def test_closed_form_heading_equals_scipy(order: str, up: str) -> None:
+    angles = np.random.default_rng(0).uniform(-180.0, 180.0, size=(2000, 3))
+    heading, tilt = heading_and_tilt(angles, order, up)
+    want_heading, want_tilt = split_heading(euler_to_matrix(angles, order), up)
+    ok = np.abs(want_tilt[:, 0]) < 89.0  # away from the tilt singularity
+    turn = (heading - want_heading + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(turn[ok], 0.0, atol=1e-10)
+    np.testing.assert_allclose(tilt[ok], want_tilt[ok], atol=1e-10)
