@@ -47,10 +47,10 @@ from motiond.daemon.protocol import (
     shard_of,
 )
 from motiond.errors import ConfigError, SpecError
+from motiond.models.matching import UNKNOWN
 from motiond.models.multistream import MultiStreamPreprocessor
 from motiond.models.recogniser import Recogniser
 from motiond.models.recognition import (
-    UNKNOWN,
     WindowAccumulator,
     WindowSums,
     window_descriptors,

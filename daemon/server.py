@@ -76,8 +76,8 @@ from motiond.daemon.security import (
     start_authenticator,
 )
 from motiond.errors import BundleError, ConfigError, MotiondError
+from motiond.models.matching import UNKNOWN
 from motiond.models.recogniser import Recogniser, load_recogniser
-from motiond.models.recognition import UNKNOWN
 
 __all__ = [
     "MAX_BATCH_MESSAGES",

@@ -72,9 +72,11 @@ import math
 from typing import Final, TypeVar
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import NotFittedError, SpecError
+from motiond.types import FloatArray
+from motiond.validation import check_int
 
 __all__ = [
     "RULES",
@@ -85,6 +87,7 @@ __all__ = [
     "moment_sums",
     "scale_normalize",
     "segment_moments",
+    "segment_terms",
     "shift_sums",
     "sliding_invariants",
 ]
@@ -112,21 +115,37 @@ _BLOCK_POINTS: Final = 1 << 13
 # span reaches 5e-7 at W = 2. Each block recomputes W - 1 overlapping segments.
 _SLIDE_SPAN_FACTOR: Final = 4
 
-_F = TypeVar("_F", float, NDArray[np.float64])
+# Why a window needs two points (the message of a bad window argument).
+_WINDOW_WHY: Final = "a window of W points holds W-1 segments"
 
-FloatArray = NDArray[np.float64]
+_F = TypeVar("_F", float, FloatArray)
 
 
 # --------------------------------------------------------------------------- core formulas
 
 
-def _segment_terms(
+def segment_terms(
     ax: _F, ay: _F, az: _F, bx: _F, by: _F, bz: _F, rule: str
 ) -> tuple[_F, _F, _F, _F, _F, _F, _F, _F, _F, _F]:
-    """The 10 moment contributions of segments a -> b (floats or equal-shape arrays).
+    """The 10 moment contributions of segments a -> b under a discrete rule.
 
-    The single definition of every rule; used for whole curves, prefix sums and
-    single stream updates alike.
+    The single definition of every rule; used for whole curves, prefix sums,
+    single stream updates and the daemon's window accumulator
+    (:class:`~motiond.models.recognition.WindowAccumulator`) alike. No checks:
+    callers validate ``rule`` and the coordinates.
+
+    Parameters
+    ----------
+    ax, ay, az, bx, by, bz : float or (...) float arrays
+        Coordinates of the start points a and end points b, about the origin
+        the sums are to be taken about; arrays all of one shape.
+    rule : str
+        One of :data:`RULES`.
+
+    Returns
+    -------
+    tuple of 10 floats or (...) float arrays
+        The segments' contributions in the order of :data:`SUM_NAMES`.
     """
     wx = bx - ax
     wy = by - ay
@@ -196,14 +215,6 @@ def _check_rule(rule: object) -> str:
     return rule
 
 
-def _check_int(value: object, name: str, minimum: int, why: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise SpecError(f"{name} must be an int >= {minimum} ({why}), got {value!r}")
-    if value < minimum:
-        raise SpecError(f"{name} must be >= {minimum} ({why}), got {value}")
-    return int(value)
-
-
 def _as_points(curves: ArrayLike, name: str, *, single: bool) -> FloatArray:
     """``curves`` as a float64 array of shape (..., T, 3) (or (T, 3) when ``single``)."""
     try:
@@ -241,7 +252,7 @@ def _terms_of_points(q: FloatArray, rule: str) -> tuple[FloatArray, ...]:
     """Per-segment terms of curves ``q`` given coordinate-major, (3, ..., T) -> 10 x (..., T-1)."""
     a = q[..., :-1]
     b = q[..., 1:]
-    return _segment_terms(a[0], a[1], a[2], b[0], b[1], b[2], rule)
+    return segment_terms(a[0], a[1], a[2], b[0], b[1], b[2], rule)
 
 
 def _batch_sums(flat: FloatArray, rule: str, origin: FloatArray | None) -> FloatArray:
@@ -526,8 +537,8 @@ def sliding_invariants(
     """
     rule = _check_rule(rule)
     pts = _as_points(curve, "curve", single=True)
-    w = _check_int(window, "window", 2, "a window of W points holds W-1 segments")
-    h = _check_int(hop, "hop", 1, "points between window starts")
+    w = check_int("window", window, 2, why=_WINDOW_WHY)
+    h = check_int("hop", hop, 1, why="points between window starts")
     t = pts.shape[0]
     if t < w:
         return np.zeros((0, 4))
@@ -597,7 +608,7 @@ class SlidingMoments:
     """
 
     def __init__(self, window: int, *, rule: str = "exact") -> None:
-        self._window = _check_int(window, "window", 2, "a window of W points holds W-1 segments")
+        self._window = check_int("window", window, 2, why=_WINDOW_WHY)
         self._rule = _check_rule(rule)
         self._cap = 2 * self._window
         self._prefix = np.zeros((self._cap, 10))
@@ -703,10 +714,10 @@ class SlidingMoments:
         rx, ry, rz = self._ref
         if k == 1:
             # One point, the common streaming case: plain floats are ~10x cheaper
-            # than numpy calls on 1-element arrays; same formulas (_segment_terms).
+            # than numpy calls on 1-element arrays; same formulas (segment_terms).
             lx, ly, lz = self._last
             x, y, z = pts[0].tolist()
-            terms = _segment_terms(lx - rx, ly - ry, lz - rz, x - rx, y - ry, z - rz, self._rule)
+            terms = segment_terms(lx - rx, ly - ry, lz - rz, x - rx, y - ry, z - rz, self._rule)
             if not all(map(math.isfinite, terms)):
                 self._overflow(pts)
             self._prefix[n] = terms

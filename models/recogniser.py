@@ -22,9 +22,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from motiond.errors import BundleError, MotiondError
 from motiond.models.bundle import npz_to_arrays, read_bundle
+from motiond.models.matching import PrototypeMatcher
 from motiond.models.preprocess import Preprocessor
 from motiond.models.projection import load_session, run_projection, session_metadata
-from motiond.models.recognition import DescriptorSpec, PrototypeMatcher
+from motiond.models.recognition import DescriptorSpec
 
 __all__ = [
     "MANIFEST_KIND",

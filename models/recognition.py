@@ -1,4 +1,4 @@
-"""Window descriptors of latent curves and nearest-prototype matching.
+"""Window descriptors of latent curves: batch, and streaming for many streams.
 
 A model has L latent spaces (one per class in motiond's default mode, one
 shared space in the paper's mode). Every preprocessed frame is projected into
@@ -31,49 +31,38 @@ on long curves: on the CMU trials the features differ from per-window
 window that barely moves (spread 1e-5, a unit from the origin) after
 thousands of frames loses its shape features.
 
-:class:`PrototypeMatcher` stores the descriptors of training windows (the
-prototypes), normalises columns (z-score, or the paper's division by the
-column maximum), and scores a window by its distance to the nearest
-prototype of each class. Per-class rejection thresholds are calibrated on
-the training windows: a class's threshold is ``mean + k std`` of its
-prototypes' distances to the nearest prototype of the same class from
-*another* trial (a window's neighbours in its own trial overlap it and would
-make the threshold far too tight).
+The descriptors are matched by :mod:`motiond.models.matching`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from motiond.errors import NotFittedError, SpecError
+from motiond.errors import SpecError
 from motiond.models.invariants import (
     RULES,
-    _segment_terms,
     invariants_from_sums,
     scale_normalize,
     segment_moments,
+    segment_terms,
 )
-from motiond.models.slots import occurrence_rank, slot_runs
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
+from motiond.models.slots import slot_runs
+from motiond.types import FloatArray, IntArray
+from motiond.validation import check_int
 
 __all__ = [
     "BLOCKS",
     "SCALES",
-    "UNKNOWN",
     "DescriptorSpec",
-    "Match",
-    "PrototypeMatcher",
     "WindowAccumulator",
     "WindowSums",
-    "occurrence_rank",
     "window_descriptors",
+    "window_invariants",
     "window_sums",
 ]
 
@@ -81,8 +70,6 @@ __all__ = [
 BLOCKS: Final = ("invariants", "centroid")
 #: How invariants enter the descriptor.
 SCALES: Final = ("log", "raw")
-#: Label of a window that no class claims.
-UNKNOWN: Final = "unknown"
 
 # Floor of the logs: a window that does not move in a space (m0 = 0) gets a
 # finite, very small value.
@@ -90,12 +77,6 @@ _LOG_FLOOR: Final = 1e-12
 # Running sums are recomputed from their ring this often (frames), which
 # bounds the rounding drift of add-new/subtract-old updates.
 _RESYNC_FRAMES: Final = 1024
-
-
-def _check_positive(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise SpecError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -123,8 +104,8 @@ class DescriptorSpec:
     rule: str = "exact"
 
     def __post_init__(self) -> None:
-        _check_positive("window", self.window, 2)
-        _check_positive("hop", self.hop, 1)
+        check_int("window", self.window, 2)
+        check_int("hop", self.hop, 1)
         blocks = tuple(self.blocks)
         if not blocks or any(b not in BLOCKS for b in blocks) or len(set(blocks)) != len(blocks):
             raise SpecError(
@@ -212,8 +193,8 @@ def window_sums(latents: ArrayLike, window: int, hop: int, *, rule: str = "exact
     WindowSums
         B = ``(T - W) // hop + 1`` windows (0 when T < W).
     """
-    w = _check_positive("window", window, 2)
-    h = _check_positive("hop", hop, 1)
+    w = check_int("window", window, 2)
+    h = check_int("hop", hop, 1)
     x = _as_latents(latents)
     t, n_spaces, q = x.shape
     n_win = 0 if t < w else (t - w) // h + 1
@@ -325,9 +306,9 @@ class WindowAccumulator:
         capacity: int = 64,
         rule: str = "exact",
     ) -> None:
-        self.window = _check_positive("window", window, 2)
-        self.hop = _check_positive("hop", hop, 1)
-        self.n_spaces = _check_positive("n_spaces", n_spaces, 1)
+        self.window = check_int("window", window, 2)
+        self.hop = check_int("hop", hop, 1)
+        self.n_spaces = check_int("n_spaces", n_spaces, 1)
         if n_latent != 3:
             raise SpecError(
                 f"n_latent must be 3 (the invariants are those of 3-D curves), got {n_latent!r}"
@@ -337,7 +318,7 @@ class WindowAccumulator:
             raise SpecError(f"rule must be one of {RULES}, got {rule!r}")
         self.rule = rule
         self._cap = 0
-        self._alloc(_check_positive("capacity", capacity, 1))
+        self._alloc(check_int("capacity", capacity, 1))
 
     def _alloc(self, cap: int) -> None:
         w, n_sp, q = self.window, self.n_spaces, self.n_latent
@@ -448,7 +429,7 @@ class WindowAccumulator:
         prev = np.empty_like(xs)
         prev[1:] = xs[:-1]
         prev[starts] = self._last[su]
-        terms = _segment_terms(
+        terms = segment_terms(
             prev[..., 0], prev[..., 1], prev[..., 2], xs[..., 0], xs[..., 1], xs[..., 2], self.rule
         )
         new_seg = np.stack(terms, axis=-1)  # (B, L, 10)
@@ -507,289 +488,3 @@ class WindowAccumulator:
         carried[1:] = total[starts[1:] - 1]
         out: FloatArray = total + np.repeat(base - carried, counts, axis=0)
         return out
-
-
-# --------------------------------------------------------------------------- matching
-
-
-@dataclass(frozen=True)
-class Match:
-    """Nearest-prototype decisions for n windows.
-
-    Attributes
-    ----------
-    labels : list of str
-        The nearest class of each window, or :data:`UNKNOWN` when its
-        distance is beyond that class's threshold (rejection on).
-    nearest : (n,) int array
-        Index into ``classes`` of the nearest class (before rejection).
-    distances : (n, C) float array
-        Distance to the nearest prototype of each class.
-    margins : (n,) float array
-        Second-nearest class distance minus the nearest (0 with one class).
-    classes : tuple of str
-    """
-
-    labels: list[str]
-    nearest: IntArray
-    distances: FloatArray
-    margins: FloatArray
-    classes: tuple[str, ...]
-
-    def top(self, i: int, k: int) -> list[tuple[str, float]]:
-        """The k nearest classes of window i with their distances, nearest first."""
-        order = np.argsort(self.distances[i], kind="stable")[:k]
-        return [(self.classes[j], float(self.distances[i, j])) for j in order]
-
-    def top_all(self, k: int) -> list[list[tuple[str, float]]]:
-        """:meth:`top` of every window (one sort for all of them)."""
-        order = np.argsort(self.distances, axis=1, kind="stable")[:, :k]
-        dist = np.take_along_axis(self.distances, order, axis=1).tolist()
-        names = self.classes
-        return [
-            [(names[j], d) for j, d in zip(row, drow, strict=True)]
-            for row, drow in zip(order.tolist(), dist, strict=True)
-        ]
-
-
-@dataclass
-class PrototypeMatcher:
-    """Nearest prototype per class, with per-class rejection thresholds.
-
-    Parameters
-    ----------
-    normalization : str
-        ``"zscore"`` (columns centred and divided by their standard
-        deviation over the prototypes; the default) or ``"max"`` (divided by
-        the column's maximum absolute value, the paper's Table III).
-    rejection_k : float
-        Threshold of class c: mean + ``rejection_k`` std of the calibration
-        distances of c's prototypes.
-
-    Attributes
-    ----------
-    classes_ : tuple of C str
-    center_, scale_ : (G,) float arrays
-        The column normalisation.
-    prototypes_ : (P, G) float array
-        Normalised descriptors, sorted by class.
-    proto_class_ : (P,) int array
-        Class index of each prototype (non-decreasing).
-    thresholds_ : (C,) float array
-    calibration_ : (C, 2) float array
-        Mean and std of each class's calibration distances.
-    """
-
-    normalization: str = "zscore"
-    rejection_k: float = 5.0
-    classes_: tuple[str, ...] = field(init=False, default=())
-    center_: FloatArray = field(init=False, repr=False)
-    scale_: FloatArray = field(init=False, repr=False)
-    prototypes_: FloatArray = field(init=False, repr=False)
-    proto_class_: IntArray = field(init=False, repr=False)
-    thresholds_: FloatArray = field(init=False, repr=False)
-    calibration_: FloatArray = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        if self.normalization not in ("zscore", "max"):
-            raise SpecError(f"normalization must be 'zscore' or 'max', got {self.normalization!r}")
-        if not np.isfinite(self.rejection_k) or self.rejection_k < 0:
-            raise SpecError(f"rejection_k must be a finite number >= 0, got {self.rejection_k}")
-
-    def fit(
-        self,
-        features: ArrayLike,
-        labels: Sequence[str],
-        groups: Sequence[str] | None = None,
-    ) -> PrototypeMatcher:
-        """Store the prototypes and calibrate the thresholds.
-
-        Parameters
-        ----------
-        features : (P, G) float array
-            Descriptors of the training windows.
-        labels : sequence of P str
-            Their classes.
-        groups : sequence of P str, optional
-            Their trials (files). Thresholds are calibrated on distances to
-            prototypes of other groups of the same class; a class with a
-            single group uses its other prototypes instead.
-        """
-        x = np.asarray(features, dtype=np.float64)
-        if x.ndim != 2 or x.shape[0] < 1:
-            raise SpecError(f"features must be a (P, G) array with P >= 1, got shape {x.shape}")
-        if len(labels) != x.shape[0]:
-            raise SpecError(f"{x.shape[0]} feature rows but {len(labels)} labels")
-        if not np.isfinite(x).all():
-            raise SpecError("features contain NaN or infinite values")
-        grp = (
-            [str(g) for g in groups] if groups is not None else [str(i) for i in range(len(labels))]
-        )
-        if len(grp) != x.shape[0]:
-            raise SpecError(f"{x.shape[0]} feature rows but {len(grp)} groups")
-        classes = tuple(dict.fromkeys(str(label) for label in labels))
-        if UNKNOWN in classes:
-            raise SpecError(f"{UNKNOWN!r} is reserved for rejected windows; rename that class")
-        index = {c: i for i, c in enumerate(classes)}
-        cls = np.array([index[str(label)] for label in labels], dtype=np.intp)
-        order = np.argsort(cls, kind="stable")
-        if self.normalization == "zscore":
-            center = x.mean(axis=0)
-            scale = x.std(axis=0)
-        else:
-            center = np.zeros(x.shape[1])
-            scale = np.abs(x).max(axis=0)
-        # A constant column carries no information: scale 1 keeps it at 0 distance.
-        scale = np.where(scale > 1e-12, scale, 1.0)
-        self.classes_ = classes
-        self.center_ = center
-        self.scale_ = scale
-        self.prototypes_ = (x[order] - center) / scale
-        self.proto_class_ = cls[order]
-        self._segments()
-        self.calibration_, self.thresholds_ = self._calibrate(np.array(grp)[order])
-        return self
-
-    def _segments(self) -> None:
-        c = len(self.classes_)
-        counts = np.bincount(self.proto_class_, minlength=c)
-        if (counts == 0).any():
-            raise SpecError("every class needs at least one prototype")
-        self._starts = np.r_[0, np.cumsum(counts)[:-1]]
-        # Matching runs in float32: twice the speed of float64 for the one
-        # (n, G) x (G, P) product that dominates it; the squared distances keep
-        # ~7 digits, far more than separates classes.
-        self._proto32 = np.ascontiguousarray(self.prototypes_.T, dtype=np.float32)
-        self._sq32 = np.einsum("pg,pg->p", self.prototypes_, self.prototypes_).astype(np.float32)
-
-    def _calibrate(self, groups: NDArray[np.str_]) -> tuple[FloatArray, FloatArray]:
-        c = len(self.classes_)
-        calib = np.zeros((c, 2))
-        for j in range(c):
-            idx = np.flatnonzero(self.proto_class_ == j)
-            p = self.prototypes_[idx]
-            d = np.sqrt(np.maximum(_sq_dist(p, p), 0.0))
-            g = groups[idx]
-            same = g[:, None] == g[None, :]
-            if len(set(g.tolist())) < 2:
-                same = np.eye(len(idx), dtype=bool)
-            if len(idx) < 2:
-                calib[j] = (0.0, 0.0)
-                continue
-            d[same] = np.inf
-            near = d.min(axis=1)
-            near = near[np.isfinite(near)]
-            calib[j] = (near.mean(), near.std())
-        return calib, calib[:, 0] + self.rejection_k * calib[:, 1]
-
-    def _check_fitted(self) -> None:
-        if not self.classes_:
-            raise NotFittedError("the PrototypeMatcher is not fitted; call fit() or from_arrays()")
-
-    def class_distances(self, features: ArrayLike) -> FloatArray:
-        """(n, C) distance from each window to the nearest prototype of each class.
-
-        Computed in float32: the squared distances carry an absolute error of
-        about 1e-7 times ``|z|^2 + |p|^2`` (G = 63 z-scored columns: ~1e-5),
-        so a distance near 0 reads as up to ~0.005; class distances that
-        decide anything are 1 or more.
-
-        Parameters
-        ----------
-        features : (n, G) float array
-            Unnormalised descriptors.
-        """
-        self._check_fitted()
-        x = np.asarray(features, dtype=np.float64)
-        g = self.prototypes_.shape[1]
-        if x.ndim != 2 or x.shape[1] != g:
-            raise SpecError(f"features must be (n, {g}), got shape {x.shape}")
-        z = ((x - self.center_) / self.scale_).astype(np.float32)
-        d2 = z @ self._proto32
-        d2 *= -2.0
-        d2 += self._sq32
-        per_class = np.minimum.reduceat(d2, self._starts, axis=1).astype(np.float64)
-        per_class += np.einsum("ng,ng->n", z, z, dtype=np.float64)[:, None]
-        out: FloatArray = np.sqrt(np.maximum(per_class, 0.0))
-        return out
-
-    def match(self, features: ArrayLike, *, reject: bool = True) -> Match:
-        """Decide n windows.
-
-        Parameters
-        ----------
-        features : (n, G) float array
-        reject : bool
-            Apply the per-class thresholds.
-        """
-        d = self.class_distances(features)
-        n = d.shape[0]
-        nearest = np.argmin(d, axis=1) if n else np.zeros(0, dtype=np.intp)
-        best = d[np.arange(n), nearest]
-        second = np.partition(d, 1, axis=1)[:, 1] if d.shape[1] > 1 else best
-        margins = second - best
-        labels = [self.classes_[j] for j in nearest]
-        if reject:
-            beyond = best > self.thresholds_[nearest]
-            labels = [UNKNOWN if b else lab for lab, b in zip(labels, beyond.tolist(), strict=True)]
-        return Match(labels, nearest, d, margins, self.classes_)
-
-    def to_arrays(self) -> dict[str, NDArray[Any]]:
-        """The fitted state as plain arrays (the bundle's ``prototypes.npz``)."""
-        self._check_fitted()
-        return {
-            "classes": np.array(self.classes_, dtype=np.str_),
-            "center": self.center_,
-            "scale": self.scale_,
-            "prototypes": self.prototypes_,
-            "proto_class": self.proto_class_.astype(np.int64),
-            "thresholds": self.thresholds_,
-            "calibration": self.calibration_,
-        }
-
-    @classmethod
-    def from_arrays(
-        cls, arrays: Mapping[str, NDArray[Any]], *, normalization: str, rejection_k: float
-    ) -> PrototypeMatcher:
-        """Inverse of :meth:`to_arrays`."""
-        need = (
-            "classes",
-            "center",
-            "scale",
-            "prototypes",
-            "proto_class",
-            "thresholds",
-            "calibration",
-        )
-        missing = [k for k in need if k not in arrays]
-        if missing:
-            raise SpecError(f"prototype arrays lack {missing}")
-        m = cls(normalization=normalization, rejection_k=rejection_k)
-        m.classes_ = tuple(str(c) for c in arrays["classes"].tolist())
-        m.center_ = np.asarray(arrays["center"], dtype=np.float64)
-        m.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
-        m.prototypes_ = np.asarray(arrays["prototypes"], dtype=np.float64)
-        m.proto_class_ = np.asarray(arrays["proto_class"], dtype=np.intp)
-        m.thresholds_ = np.asarray(arrays["thresholds"], dtype=np.float64)
-        m.calibration_ = np.asarray(arrays["calibration"], dtype=np.float64)
-        g = m.prototypes_.shape[1] if m.prototypes_.ndim == 2 else -1
-        c = len(m.classes_)
-        if (
-            g < 1
-            or m.center_.shape != (g,)
-            or m.scale_.shape != (g,)
-            or m.proto_class_.shape != (m.prototypes_.shape[0],)
-            or m.thresholds_.shape != (c,)
-            or (m.proto_class_.size and (np.diff(m.proto_class_) < 0).any())
-            or (m.proto_class_.size and (m.proto_class_.min() < 0 or m.proto_class_.max() >= c))
-        ):
-            raise SpecError("prototype arrays are inconsistent (shapes or class order)")
-        m._segments()
-        return m
-
-
-def _sq_dist(a: FloatArray, b: FloatArray) -> FloatArray:
-    out: FloatArray = (
-        np.einsum("ig,ig->i", a, a)[:, None] - 2.0 * (a @ b.T) + np.einsum("jg,jg->j", b, b)
-    )
-    return out

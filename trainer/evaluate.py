@@ -32,9 +32,9 @@ from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import FrameBlock
 from motiond.errors import MotiondError, SpecError
 from motiond.io.loader import load_motion
+from motiond.models.matching import UNKNOWN
 from motiond.models.motion import Motion
 from motiond.models.recogniser import Recogniser
-from motiond.models.recognition import UNKNOWN
 from motiond.trainer.scores import Report, classification_report, file_accuracy, majority_vote
 from motiond.trainer.train import LabelledFile
 

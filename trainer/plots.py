@@ -120,7 +120,7 @@ def plot_bundle(model: Any, bundle_dir: str | Path, out_dir: str | Path) -> list
     spec = model.spec
     q = model.n_latent
     per_space = spec.width(1, q)
-    protos = matcher.prototypes_ * matcher.scale_ + matcher.center_
+    protos = matcher.prototypes_ * matcher.scale_ + matcher.mean_
     cmap = plt.get_cmap("tab10")
     paths = []
     for i, space in enumerate(model.spaces):

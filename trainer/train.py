@@ -16,7 +16,7 @@ Steps (docs/bundle.md describes the result file by file):
    graph* (the daemon's own path) and cut into windows of ``window_seconds``
    every ``prototype_hop_seconds``, each described by
    :func:`~motiond.models.recognition.window_descriptors`.
-6. **Matching**: :class:`~motiond.models.recognition.PrototypeMatcher` with
+6. **Matching**: :class:`~motiond.models.matching.PrototypeMatcher` with
    per-class rejection thresholds calibrated on the training windows.
 
 Modes
@@ -49,6 +49,7 @@ from motiond.errors import ConfigError
 from motiond.io.labels import read_index
 from motiond.io.loader import load_motion
 from motiond.models.bundle import arrays_to_npz, write_bundle
+from motiond.models.matching import PrototypeMatcher
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
 from motiond.models.projection import load_session, run_projection
@@ -60,12 +61,7 @@ from motiond.models.recogniser import (
     Recogniser,
     recogniser_from_files,
 )
-from motiond.models.recognition import (
-    DescriptorSpec,
-    PrototypeMatcher,
-    window_descriptors,
-    window_sums,
-)
+from motiond.models.recognition import DescriptorSpec, window_descriptors, window_sums
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM

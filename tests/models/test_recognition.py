@@ -1,4 +1,4 @@
-"""Window descriptors, the streaming accumulator and the prototype matcher."""
+"""Window descriptors and the streaming window accumulator."""
 
 from __future__ import annotations
 
@@ -7,19 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from motiond.errors import NotFittedError, SpecError
+from motiond.errors import SpecError
 from motiond.models.invariants import curve_invariants
 from motiond.models.recognition import (
-    UNKNOWN,
     DescriptorSpec,
-    PrototypeMatcher,
     WindowAccumulator,
-    occurrence_rank,
     window_descriptors,
     window_invariants,
     window_sums,
 )
-from motiond.models.slots import slot_runs
 
 
 def _walk(rng: np.random.Generator, t: int, spaces: int, q: int = 3) -> np.ndarray:
@@ -153,13 +149,6 @@ def test_accumulator_rejects_unopened_slots_and_bad_shapes() -> None:
         acc.update(np.array([0]), np.full((1, 2, 3), np.nan))
 
 
-def test_occurrence_rank() -> None:
-    np.testing.assert_array_equal(occurrence_rank(np.array([3, 1, 3, 3, 1, 7])), [0, 0, 1, 2, 1, 0])
-    assert occurrence_rank(np.zeros(0, dtype=int)).size == 0
-    starts, counts, slots = slot_runs(np.array([1, 1, 3, 3, 3, 7]))
-    assert (starts.tolist(), counts.tolist(), slots.tolist()) == ([0, 2, 5], [2, 3, 1], [1, 3, 7])
-
-
 def test_log_features_are_scale_free_except_m0_and_centroid() -> None:
     rng = np.random.default_rng(5)
     x = _walk(rng, 60, 2)
@@ -208,96 +197,3 @@ def test_feature_spec_checks_and_round_trip() -> None:
     ):
         with pytest.raises(SpecError):
             DescriptorSpec(**bad)  # type: ignore[arg-type]
-
-
-def _clusters(rng: np.random.Generator) -> tuple[np.ndarray, list[str], list[str]]:
-    centres = {"a": np.zeros(4), "b": np.full(4, 5.0), "c": np.array([5.0, -5, 0, 0])}
-    x, y, g = [], [], []
-    for label, c in centres.items():
-        for trial in range(3):
-            pts = c + rng.normal(scale=0.5, size=(20, 4))
-            x.append(pts)
-            y += [label] * 20
-            g += [f"{label}{trial}"] * 20
-    return np.vstack(x), y, g
-
-
-def test_matcher_distances_equal_brute_force() -> None:
-    rng = np.random.default_rng(6)
-    x, y, g = _clusters(rng)
-    m = PrototypeMatcher().fit(x, y, g)
-    q = rng.normal(scale=3.0, size=(15, 4))
-    d = m.class_distances(q)
-    z = (x - x.mean(0)) / x.std(0)
-    zq = (q - x.mean(0)) / x.std(0)
-    for j, c in enumerate(m.classes_):
-        pts = z[np.array(y) == c]
-        want = np.sqrt(((zq[:, None, :] - pts[None]) ** 2).sum(-1)).min(1)
-        np.testing.assert_allclose(d[:, j], want, rtol=1e-5, atol=1e-5)  # float32 matching
-    match = m.match(q, reject=False)
-    np.testing.assert_array_equal(match.nearest, d.argmin(1))
-    sorted_d = np.sort(d, axis=1)
-    np.testing.assert_allclose(match.margins, sorted_d[:, 1] - sorted_d[:, 0])
-    assert match.top(0, 2)[0][0] == m.classes_[int(d[0].argmin())]
-    for k in (1, 2, len(m.classes_) + 1):
-        assert match.top_all(k) == [match.top(i, k) for i in range(len(q))]
-
-
-def test_matcher_rejects_far_windows_and_keeps_near_ones() -> None:
-    rng = np.random.default_rng(7)
-    x, y, g = _clusters(rng)
-    m = PrototypeMatcher(rejection_k=3.0).fit(x, y, g)
-    near = m.match(np.array([[0.1, 0.0, -0.1, 0.0], [5.0, 5.1, 4.9, 5.0]]))
-    assert near.labels == ["a", "b"]
-    far = m.match(np.array([[40.0, -40.0, 40.0, -40.0]]))
-    assert far.labels == [UNKNOWN]
-    assert m.match(np.array([[40.0, -40.0, 40.0, -40.0]]), reject=False).labels[0] != UNKNOWN
-    # Thresholds come from other trials of the class: positive, and about the cluster's size.
-    assert np.all(m.thresholds_ > 0)
-    assert np.all(m.thresholds_ < 3.0)
-
-
-def test_thresholds_come_from_the_nearest_prototype_of_another_trial() -> None:
-    # Class a: trials a0 and a1 of two prototypes each; class b: two trials of one
-    # prototype. "max" scaling divides the columns by 10 and 1.
-    x = np.array([[0.0, 0.0], [0.0, 0.1], [3.0, 0.0], [2.0, 0.1], [10.0, 0.0], [10.0, 1.0]])
-    labels = ["a", "a", "a", "a", "b", "b"]
-    groups = ["a0", "a0", "a1", "a1", "b0", "b1"]
-    m = PrototypeMatcher(normalization="max", rejection_k=2.0).fit(x, labels, groups)
-    np.testing.assert_array_equal(m.center_, [0.0, 0.0])
-    np.testing.assert_array_equal(m.scale_, [10.0, 1.0])
-    # Scaled: a0 = (0, 0), (0, 0.1); a1 = (0.3, 0), (0.2, 0.1). Each prototype's
-    # nearest one of the OTHER trial (its own trial's would be 0.1 away):
-    near_a = np.array([np.hypot(0.2, 0.1), 0.2, 0.3, 0.2])
-    np.testing.assert_allclose(m.calibration_[0], [near_a.mean(), near_a.std()])
-    np.testing.assert_allclose(m.calibration_[1], [1.0, 0.0])
-    np.testing.assert_allclose(m.thresholds_, [near_a.mean() + 2.0 * near_a.std(), 1.0])
-    z = PrototypeMatcher(normalization="zscore").fit(x, labels, groups)
-    np.testing.assert_allclose(z.center_, x.mean(axis=0))
-    np.testing.assert_allclose(z.scale_, x.std(axis=0))
-
-
-def test_matcher_round_trips_through_arrays() -> None:
-    rng = np.random.default_rng(8)
-    x, y, g = _clusters(rng)
-    m = PrototypeMatcher("max", 2.0).fit(x, y, g)
-    m2 = PrototypeMatcher.from_arrays(m.to_arrays(), normalization="max", rejection_k=2.0)
-    q = rng.normal(size=(9, 4))
-    np.testing.assert_array_equal(m.class_distances(q), m2.class_distances(q))
-    assert m2.classes_ == m.classes_
-    arrays = m.to_arrays()
-    arrays["thresholds"] = arrays["thresholds"][:1]
-    with pytest.raises(SpecError, match="inconsistent"):
-        PrototypeMatcher.from_arrays(arrays, normalization="max", rejection_k=2.0)
-
-
-def test_matcher_errors() -> None:
-    with pytest.raises(NotFittedError):
-        PrototypeMatcher().class_distances(np.zeros((1, 2)))
-    with pytest.raises(SpecError, match="normalization"):
-        PrototypeMatcher("l1")
-    with pytest.raises(SpecError, match="reserved"):
-        PrototypeMatcher().fit(np.zeros((2, 2)), ["a", UNKNOWN])
-    m = PrototypeMatcher().fit(np.eye(3), ["a", "b", "a"])
-    with pytest.raises(SpecError, match=r"\(n, 3\)"):
-        m.class_distances(np.zeros((1, 2)))

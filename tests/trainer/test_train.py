@@ -222,7 +222,7 @@ def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
     )
     desc = window_descriptors(model.spec, sums)
     m = model.matcher
-    z = (desc - m.center_) / m.scale_
+    z = (desc - m.mean_) / m.scale_
     # Every window of a training trial is a prototype: distance 0 to its own class.
     d = m.class_distances(desc)
     # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)

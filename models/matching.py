@@ -1,0 +1,346 @@
+"""Nearest-prototype matching of window descriptors, with per-class rejection.
+
+:class:`PrototypeMatcher` stores the descriptors of training windows (the
+prototypes; :mod:`motiond.models.recognition` computes them), normalises
+columns (z-score, or the paper's division by the column maximum), and scores
+a window by its distance to the nearest prototype of each class. Per-class
+rejection thresholds are calibrated on the training windows: a class's
+threshold is ``mean + k std`` of its prototypes' distances to the nearest
+prototype of the same class from *another* trial (a window's neighbours in
+its own trial overlap it and would make the threshold far too tight). A
+window beyond the threshold of its nearest class is labelled :data:`UNKNOWN`.
+
+Training fits the matcher and writes it into the bundle's ``prototypes.npz``
+(:meth:`PrototypeMatcher.to_arrays`); the daemon reads it back
+(:meth:`PrototypeMatcher.from_arrays`) and matches every completed window.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from motiond.errors import NotFittedError, SpecError
+from motiond.types import FloatArray, IntArray
+
+__all__ = ["NORMALIZATIONS", "UNKNOWN", "Match", "PrototypeMatcher"]
+
+#: Label of a window that no class claims.
+UNKNOWN: Final = "unknown"
+#: Column normalisations of :class:`PrototypeMatcher`.
+NORMALIZATIONS: Final = ("zscore", "max")
+
+
+@dataclass(frozen=True)
+class Match:
+    """Nearest-prototype decisions for n windows.
+
+    Attributes
+    ----------
+    labels : list of str
+        The nearest class of each window, or :data:`UNKNOWN` when its
+        distance is beyond that class's threshold (rejection on).
+    nearest : (n,) int array
+        Index into ``classes`` of the nearest class (before rejection).
+    distances : (n, C) float array
+        Distance to the nearest prototype of each class.
+    margins : (n,) float array
+        Second-nearest class distance minus the nearest (0 with one class).
+    classes : tuple of str
+    """
+
+    labels: list[str]
+    nearest: IntArray
+    distances: FloatArray
+    margins: FloatArray
+    classes: tuple[str, ...]
+
+    def top(self, i: int, k: int) -> list[tuple[str, float]]:
+        """The k nearest classes of window i with their distances, nearest first."""
+        order = np.argsort(self.distances[i], kind="stable")[:k]
+        return [(self.classes[j], float(self.distances[i, j])) for j in order]
+
+    def top_all(self, k: int) -> list[list[tuple[str, float]]]:
+        """:meth:`top` of every window (one sort for all of them)."""
+        order = np.argsort(self.distances, axis=1, kind="stable")[:, :k]
+        dist = np.take_along_axis(self.distances, order, axis=1).tolist()
+        names = self.classes
+        return [
+            [(names[j], d) for j, d in zip(row, drow, strict=True)]
+            for row, drow in zip(order.tolist(), dist, strict=True)
+        ]
+
+
+@dataclass
+class PrototypeMatcher:
+    """Nearest prototype per class, with per-class rejection thresholds.
+
+    Parameters
+    ----------
+    normalization : str
+        One of :data:`NORMALIZATIONS`: ``"zscore"`` (columns centred and
+        divided by their standard deviation over the prototypes; the default)
+        or ``"max"`` (divided by the column's maximum absolute value, the
+        paper's Table III).
+    rejection_k : float
+        Threshold of class c: mean + ``rejection_k`` std of the calibration
+        distances of c's prototypes.
+
+    Both are checked by :meth:`fit` and :meth:`from_arrays`, not on
+    construction (the scikit-learn convention).
+
+    Attributes
+    ----------
+    classes_ : tuple of C str
+    mean_ : (G,) float array
+        Subtracted from every descriptor column: the mean of the training
+        descriptors (``"zscore"``), or zeros (``"max"``). Stored in the
+        bundle under the key ``"center"``.
+    scale_ : (G,) float array
+        Divides every centred column.
+    prototypes_ : (P, G) float array
+        Normalised descriptors, sorted by class.
+    proto_class_ : (P,) int array
+        Class index of each prototype (non-decreasing).
+    thresholds_ : (C,) float array
+    calibration_ : (C, 2) float array
+        Mean and std of each class's calibration distances.
+    """
+
+    normalization: str = "zscore"
+    rejection_k: float = 5.0
+    classes_: tuple[str, ...] = field(init=False, default=())
+    mean_: FloatArray = field(init=False, repr=False)
+    scale_: FloatArray = field(init=False, repr=False)
+    prototypes_: FloatArray = field(init=False, repr=False)
+    proto_class_: IntArray = field(init=False, repr=False)
+    thresholds_: FloatArray = field(init=False, repr=False)
+    calibration_: FloatArray = field(init=False, repr=False)
+
+    def _check_params(self) -> None:
+        if self.normalization not in NORMALIZATIONS:
+            raise SpecError(
+                f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}"
+            )
+        if not np.isfinite(self.rejection_k) or self.rejection_k < 0:
+            raise SpecError(f"rejection_k must be a finite number >= 0, got {self.rejection_k}")
+
+    def fit(
+        self,
+        descriptors: ArrayLike,
+        labels: Sequence[str],
+        groups: Sequence[str] | None = None,
+    ) -> PrototypeMatcher:
+        """Store the prototypes and calibrate the thresholds.
+
+        Parameters
+        ----------
+        descriptors : (P, G) float array
+            Descriptors of the training windows.
+        labels : sequence of P str
+            Their classes.
+        groups : sequence of P str, optional
+            Their trials (files). Thresholds are calibrated on distances to
+            prototypes of other groups of the same class; a class with a
+            single group uses its other prototypes instead.
+
+        Raises
+        ------
+        SpecError
+            If a hyperparameter is out of range, the arrays do not fit
+            together, or a class is named :data:`UNKNOWN`.
+        """
+        self._check_params()
+        x = np.asarray(descriptors, dtype=np.float64)
+        if x.ndim != 2 or x.shape[0] < 1:
+            raise SpecError(f"descriptors must be a (P, G) array with P >= 1, got shape {x.shape}")
+        if len(labels) != x.shape[0]:
+            raise SpecError(f"{x.shape[0]} descriptor rows but {len(labels)} labels")
+        if not np.isfinite(x).all():
+            raise SpecError("descriptors contain NaN or infinite values")
+        grp = (
+            [str(g) for g in groups] if groups is not None else [str(i) for i in range(len(labels))]
+        )
+        if len(grp) != x.shape[0]:
+            raise SpecError(f"{x.shape[0]} descriptor rows but {len(grp)} groups")
+        classes = tuple(dict.fromkeys(str(label) for label in labels))
+        if UNKNOWN in classes:
+            raise SpecError(f"{UNKNOWN!r} is reserved for rejected windows; rename that class")
+        index = {c: i for i, c in enumerate(classes)}
+        cls = np.array([index[str(label)] for label in labels], dtype=np.intp)
+        order = np.argsort(cls, kind="stable")
+        if self.normalization == "zscore":
+            mean = x.mean(axis=0)
+            scale = x.std(axis=0)
+        else:
+            mean = np.zeros(x.shape[1])
+            scale = np.abs(x).max(axis=0)
+        # A constant column carries no information: scale 1 keeps it at 0 distance.
+        scale = np.where(scale > 1e-12, scale, 1.0)
+        self.classes_ = classes
+        self.mean_ = mean
+        self.scale_ = scale
+        self.prototypes_ = (x[order] - mean) / scale
+        self.proto_class_ = cls[order]
+        self._segments()
+        self.calibration_, self.thresholds_ = self._calibrate(np.array(grp)[order])
+        return self
+
+    def _segments(self) -> None:
+        c = len(self.classes_)
+        counts = np.bincount(self.proto_class_, minlength=c)
+        if (counts == 0).any():
+            raise SpecError("every class needs at least one prototype")
+        self._starts = np.r_[0, np.cumsum(counts)[:-1]]
+        # Matching runs in float32: twice the speed of float64 for the one
+        # (n, G) x (G, P) product that dominates it; the squared distances keep
+        # ~7 digits, far more than separates classes.
+        self._proto32 = np.ascontiguousarray(self.prototypes_.T, dtype=np.float32)
+        self._sq32 = np.einsum("pg,pg->p", self.prototypes_, self.prototypes_).astype(np.float32)
+
+    def _calibrate(self, groups: NDArray[np.str_]) -> tuple[FloatArray, FloatArray]:
+        c = len(self.classes_)
+        calib = np.zeros((c, 2))
+        for j in range(c):
+            idx = np.flatnonzero(self.proto_class_ == j)
+            p = self.prototypes_[idx]
+            d = np.sqrt(np.maximum(_sq_dist(p, p), 0.0))
+            g = groups[idx]
+            same = g[:, None] == g[None, :]
+            if len(set(g.tolist())) < 2:
+                same = np.eye(len(idx), dtype=bool)
+            if len(idx) < 2:
+                calib[j] = (0.0, 0.0)
+                continue
+            d[same] = np.inf
+            near = d.min(axis=1)
+            near = near[np.isfinite(near)]
+            calib[j] = (near.mean(), near.std())
+        return calib, calib[:, 0] + self.rejection_k * calib[:, 1]
+
+    def _check_fitted(self) -> None:
+        if not self.classes_:
+            raise NotFittedError("the PrototypeMatcher is not fitted; call fit() or from_arrays()")
+
+    def class_distances(self, descriptors: ArrayLike) -> FloatArray:
+        """(n, C) distance from each window to the nearest prototype of each class.
+
+        Computed in float32: the squared distances carry an absolute error of
+        about 1e-7 times ``|z|^2 + |p|^2`` (G = 63 z-scored columns: ~1e-5),
+        so a distance near 0 reads as up to ~0.005; class distances that
+        decide anything are 1 or more.
+
+        Parameters
+        ----------
+        descriptors : (n, G) float array
+            Unnormalised descriptors.
+        """
+        self._check_fitted()
+        x = np.asarray(descriptors, dtype=np.float64)
+        g = self.prototypes_.shape[1]
+        if x.ndim != 2 or x.shape[1] != g:
+            raise SpecError(f"descriptors must be (n, {g}), got shape {x.shape}")
+        z = ((x - self.mean_) / self.scale_).astype(np.float32)
+        d2 = z @ self._proto32
+        d2 *= -2.0
+        d2 += self._sq32
+        per_class = np.minimum.reduceat(d2, self._starts, axis=1).astype(np.float64)
+        per_class += np.einsum("ng,ng->n", z, z, dtype=np.float64)[:, None]
+        out: FloatArray = np.sqrt(np.maximum(per_class, 0.0))
+        return out
+
+    def match(self, descriptors: ArrayLike, *, reject: bool = True) -> Match:
+        """Decide n windows.
+
+        Parameters
+        ----------
+        descriptors : (n, G) float array
+        reject : bool
+            Apply the per-class thresholds.
+        """
+        d = self.class_distances(descriptors)
+        n = d.shape[0]
+        nearest = np.argmin(d, axis=1) if n else np.zeros(0, dtype=np.intp)
+        best = d[np.arange(n), nearest]
+        second = np.partition(d, 1, axis=1)[:, 1] if d.shape[1] > 1 else best
+        margins = second - best
+        labels = [self.classes_[j] for j in nearest]
+        if reject:
+            beyond = best > self.thresholds_[nearest]
+            labels = [UNKNOWN if b else lab for lab, b in zip(labels, beyond.tolist(), strict=True)]
+        return Match(labels, nearest, d, margins, self.classes_)
+
+    def to_arrays(self) -> dict[str, NDArray[Any]]:
+        """The fitted state as plain arrays (the bundle's ``prototypes.npz``).
+
+        The keys are the bundle format's: ``"center"`` holds :attr:`mean_`.
+        """
+        self._check_fitted()
+        return {
+            "classes": np.array(self.classes_, dtype=np.str_),
+            "center": self.mean_,
+            "scale": self.scale_,
+            "prototypes": self.prototypes_,
+            "proto_class": self.proto_class_.astype(np.int64),
+            "thresholds": self.thresholds_,
+            "calibration": self.calibration_,
+        }
+
+    @classmethod
+    def from_arrays(
+        cls, arrays: Mapping[str, NDArray[Any]], *, normalization: str, rejection_k: float
+    ) -> PrototypeMatcher:
+        """Inverse of :meth:`to_arrays`.
+
+        Raises
+        ------
+        SpecError
+            If a hyperparameter is out of range, or an array is missing or
+            does not fit the others.
+        """
+        need = (
+            "classes",
+            "center",
+            "scale",
+            "prototypes",
+            "proto_class",
+            "thresholds",
+            "calibration",
+        )
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise SpecError(f"prototype arrays lack {missing}")
+        m = cls(normalization=normalization, rejection_k=rejection_k)
+        m._check_params()
+        m.classes_ = tuple(str(c) for c in arrays["classes"].tolist())
+        m.mean_ = np.asarray(arrays["center"], dtype=np.float64)
+        m.scale_ = np.asarray(arrays["scale"], dtype=np.float64)
+        m.prototypes_ = np.asarray(arrays["prototypes"], dtype=np.float64)
+        m.proto_class_ = np.asarray(arrays["proto_class"], dtype=np.intp)
+        m.thresholds_ = np.asarray(arrays["thresholds"], dtype=np.float64)
+        m.calibration_ = np.asarray(arrays["calibration"], dtype=np.float64)
+        g = m.prototypes_.shape[1] if m.prototypes_.ndim == 2 else -1
+        c = len(m.classes_)
+        if (
+            g < 1
+            or m.mean_.shape != (g,)
+            or m.scale_.shape != (g,)
+            or m.proto_class_.shape != (m.prototypes_.shape[0],)
+            or m.thresholds_.shape != (c,)
+            or (m.proto_class_.size and (np.diff(m.proto_class_) < 0).any())
+            or (m.proto_class_.size and (m.proto_class_.min() < 0 or m.proto_class_.max() >= c))
+        ):
+            raise SpecError("prototype arrays are inconsistent (shapes or class order)")
+        m._segments()
+        return m
+
+
+def _sq_dist(a: FloatArray, b: FloatArray) -> FloatArray:
+    out: FloatArray = (
+        np.einsum("ig,ig->i", a, a)[:, None] - 2.0 * (a @ b.T) + np.einsum("jg,jg->j", b, b)
+    )
+    return out
