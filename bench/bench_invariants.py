@@ -4,8 +4,15 @@ Windows of T = 40 points, single core. Prints windows per second for
 
 - the batch form ``curve_invariants`` on a (B, 40, 3) array;
 - the prefix-sum form ``sliding_invariants`` over one long curve, hop 1 and 10;
-- the streaming form ``SlidingMoments.update`` + ``invariants`` once per hop
-  (per-call cost in microseconds).
+- the one-stream form ``SlidingMoments.update`` + ``invariants`` once per hop
+  (per-call cost in microseconds);
+- the daemon's form, ``WindowAccumulator.update`` on 1000 streams x 1 frame
+  per call (one latent space) + ``window_invariants`` of the windows it
+  completes, hop 1 and 10.
+
+The first three are library forms that no motiond command runs; the daemon
+(and ``motiond evaluate``) run the last (docs/invariants.md, "What production
+runs").
 
 Usage::
 
@@ -35,8 +42,11 @@ from motiond.models.invariants import (
     curve_invariants,
     sliding_invariants,
 )
+from motiond.models.recognition import WindowAccumulator, window_invariants
 
 T = 40
+#: Streams of the WindowAccumulator case, each sending one frame per update call.
+N_STREAMS = 1000
 
 
 def best_time(fn: Callable[[], object], repeat: int) -> float:
@@ -69,6 +79,24 @@ def stream(curve: NDArray[np.float64], hop: int, rule: str) -> int:
     return calls
 
 
+def accumulate(curve: NDArray[np.float64], hop: int, rule: str) -> int:
+    """Feed ``curve`` as N_STREAMS streams, one frame of each per call; count the windows."""
+    per_stream = curve.shape[0] // N_STREAMS
+    # Stream i is the i-th stretch of the curve; frames[t] holds every stream's frame t.
+    frames = curve[: per_stream * N_STREAMS].reshape(N_STREAMS, per_stream, 1, 3)
+    frames = np.ascontiguousarray(frames.transpose(1, 0, 2, 3))
+    acc = WindowAccumulator(T, hop, 1, capacity=N_STREAMS, rule=rule)
+    slots = np.arange(N_STREAMS)
+    for slot in slots.tolist():
+        acc.reset(slot)
+    windows = 0
+    for tick in frames:
+        _, sums = acc.update(slots, tick)
+        window_invariants(sums)
+        windows += sums.moments.shape[0]
+    return windows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, a few seconds")
@@ -96,6 +124,11 @@ def main() -> None:
         calls = stream(short, hop, args.rule)
         dt = best_time(partial(stream, short, hop, args.rule), max(1, repeat // 2))
         rows.append(("SlidingMoments", f"{n_stream} pts hop={hop}", calls, dt))
+    for hop in (1, 10):
+        windows = accumulate(curve, hop, args.rule)
+        dt = best_time(partial(accumulate, curve, hop, args.rule), max(1, repeat // 2))
+        case = f"{N_STREAMS} streams x {n_curve // N_STREAMS} frames hop={hop}"
+        rows.append(("WindowAccumulator", case, windows, dt))
 
     print(
         f"motiond invariants bench: W = {T} points, rule {args.rule!r}, single thread, "
@@ -117,6 +150,10 @@ def main() -> None:
         if i == 0:
             print("  ".join("-" * w for w in widths))
     print("SlidingMoments us/window = one update(hop points) + one invariants() call")
+    print(
+        f"WindowAccumulator us/window = update calls of {N_STREAMS} frames + window_invariants, "
+        "per completed window"
+    )
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ closed forms of a segment already hold with 2 points. The other rules are
 quadrature approximations of that polyline whose error depends on the sampling.
 As an estimate of a smooth curve that the points sample, no rule is exact and
 all share m0 (the chord length). With 40 samples of four smooth test curves
-(tests/test_invariants.py), "exact" is closer to the dense curve than
+(tests/models/test_invariants.py), "exact" is closer to the dense curve than
 "midpoint" on all four, and closest of all rules on a gently bending arc; on
 the three that turn a lot between samples "trapezoid" and "paper" are closer
 than "exact": the chord polygon lies inside the curve, and their heavier
@@ -60,10 +60,27 @@ order of :data:`SUM_NAMES`::
 some origin. Invariants do not depend on that origin, but precision does:
 ``C = S2 - S1 S1^T / S0`` cancels when the origin is far from the curve, so
 internally sums are taken about a point of (or near) the curve, and
-:func:`shift_sums` moves sums between origins.
+:func:`shift_sums` moves sums between origins. The window sums of recognition
+(:mod:`motiond.models.recognition`) are taken about the latent origin instead:
+this module's curves may lie anywhere (mocap coordinates, a stream drifting
+without end), whereas latent curves stay O(1) about the origin (the training
+latents are centred), and one fixed origin lets the daemon add and subtract
+the segments of many streams' windows without moving sums between origins.
 
 Degenerate curves (fewer than 2 points, or of length 0) have all four
 invariants 0, and their normalised invariants are 0 too.
+
+What production runs
+--------------------
+Recognition (:mod:`motiond.models.recognition`) builds on :func:`segment_terms`,
+:func:`segment_moments`, :func:`invariants_from_sums` and :func:`scale_normalize`:
+training through ``window_sums``, the daemon (``motiond serve``, and ``motiond
+evaluate``, which runs the daemon's socket-free ``Pipeline``) through
+``WindowAccumulator``, which the tests check against ``window_sums``.
+:func:`curve_invariants` describes whole curves (``motiond describe``) and is
+the reference every other form is tested against. :func:`sliding_invariants`
+(every window of one curve) and :class:`SlidingMoments` (the last window of one
+3-D stream) are library forms that no motiond command runs.
 """
 
 from __future__ import annotations
@@ -582,6 +599,10 @@ def _slide_blocks(
 
 class SlidingMoments:
     """Invariants of the last ``window`` points of a stream, O(1) per query.
+
+    One 3-D stream, for library use: the daemon's form (many streams, every
+    latent space, windows on a hop) is
+    :class:`~motiond.models.recognition.WindowAccumulator`.
 
     Keeps prefix sums of the per-segment contributions in a buffer of
     ``2 * window`` rows. When the buffer fills, the rows still needed are

@@ -28,8 +28,12 @@ what training applied. Its steps, in order:
    per-channel standard deviation.
 
 Every step is an ``update`` over a chunk of frames with a little carried state,
-so the batch transform is literally the streaming one fed all frames at once:
-:meth:`Preprocessor.stream` gives the daemon the same code path.
+so the batch transform (what training runs) is literally the streaming one,
+:class:`PreprocessStream` (:meth:`Preprocessor.stream`), fed all frames at
+once. The daemon, and ``motiond evaluate`` through the daemon's own
+``Pipeline``, run the many-stream form of the same steps,
+:class:`~motiond.models.multistream.MultiStreamPreprocessor`, which the tests
+check against one :class:`PreprocessStream` per stream.
 """
 
 from __future__ import annotations

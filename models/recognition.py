@@ -19,19 +19,35 @@ described by, per latent space:
 Everything is computed from *window sums*: per space the 10 moment sums of
 the window's segments about the origin (layout
 :data:`~motiond.models.invariants.SUM_NAMES`) and the sum of its points.
-:func:`window_sums` computes them for whole curves (the trainer),
-:class:`WindowAccumulator` for many streams frame by frame with
-O(1) work per frame (the daemon); both feed :func:`window_descriptors`, so batch
-and streaming descriptors are the same numbers up to rounding. Sums are taken
-about the latent origin: latent coordinates of a model are O(1) around it
-(the training latents are centred). The central moments then cancel about
-(|centroid| / spread)^2 of their digits, and the batch prefix sums lose more
-on long curves: on the CMU trials the features differ from per-window
+:func:`window_sums` computes them for whole curves (the trainer's
+prototypes), :class:`WindowAccumulator` for many streams frame by frame with
+O(1) work per frame; both feed :func:`window_descriptors`, so batch and
+streaming descriptors are the same numbers up to rounding. The descriptors
+are matched by :mod:`motiond.models.matching`.
+
+:class:`WindowAccumulator` is what the daemon runs: its ``Pipeline``
+(:mod:`motiond.daemon.pipeline`) feeds it every stream's latent frames, and
+``motiond evaluate`` streams its files through that same ``Pipeline``.
+Training runs :func:`window_sums`. The tests check the accumulator against
+:func:`window_sums` for any interleaving and chunking of streams, and
+:func:`window_sums` against per-window
+:func:`~motiond.models.invariants.curve_invariants`. The single-curve sliding
+and streaming forms of :mod:`motiond.models.invariants` (``sliding_invariants``,
+``SlidingMoments``) take no part in recognition.
+
+Sums are taken about the latent origin, not near the curve as
+:mod:`motiond.models.invariants` takes them, because latent coordinates of a
+model are O(1) around the origin (the training latents are centred) and one
+fixed origin for every window of every stream lets the accumulator add each
+new segment and subtract the leaving one without moving sums between origins.
+The central moments then cancel about (|centroid| / spread)^2 of their digits,
+and the batch prefix sums lose more on long curves: on the CMU trials the
+features differ from per-window
 :func:`~motiond.models.invariants.curve_invariants` by 1e-6 at most, but a
 window that barely moves (spread 1e-5, a unit from the origin) after
-thousands of frames loses its shape features.
-
-The descriptors are matched by :mod:`motiond.models.matching`.
+thousands of frames loses its shape features. The accumulator's running sums
+do not drift further: it recomputes them from its rings every
+:data:`_RESYNC_FRAMES` (1024) frames.
 """
 
 from __future__ import annotations
