@@ -9,13 +9,12 @@ largest gap, at Walk2-Golf3, is 0.7245 against a printed 0.73).
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import SpecError
+from motiond.types import FloatArray, IntArray
 
 __all__ = ["column_max_abs", "distance_matrix", "max_normalize", "nearest_other"]
-
-FloatArray = NDArray[np.float64]
 
 # Rows of the first operand per block in distance_matrix: bounds the (rows, M, F)
 # difference temporary to a few MB.
@@ -116,7 +115,7 @@ def distance_matrix(features: ArrayLike, other: ArrayLike | None = None) -> Floa
     return out
 
 
-def nearest_other(dist: ArrayLike) -> NDArray[np.intp]:
+def nearest_other(dist: ArrayLike) -> IntArray:
     """Index of each row's nearest other row.
 
     Parameters

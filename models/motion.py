@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
-from numpy.typing import NDArray
 
 from motiond.errors import SpecError
+from motiond.types import FloatArray, IntArray
 
 #: Channel suffixes: translations, Euler rotations, bone length (Acclaim ``l``).
 CHANNEL_AXES = ("tx", "ty", "tz", "rx", "ry", "rz", "l")
@@ -56,7 +56,7 @@ class Motion:
         The vertical axis of the world frame (``"y"`` for CMU and most BVH).
     """
 
-    frames: NDArray[np.float64]
+    frames: FloatArray
     channels: tuple[str, ...]
     frame_rate: float
     source: str = "<memory>"
@@ -108,7 +108,7 @@ class Motion:
         """Seconds from the first frame to the last."""
         return (self.n_frames - 1) / self.frame_rate if self.n_frames else 0.0
 
-    def index(self, names: Iterable[str]) -> NDArray[np.intp]:
+    def index(self, names: Iterable[str]) -> IntArray:
         """Column indices of ``names``.
 
         Raises
@@ -126,7 +126,7 @@ class Motion:
             )
         return np.array([where[n] for n in names], dtype=np.intp)
 
-    def column(self, name: str) -> NDArray[np.float64]:
+    def column(self, name: str) -> FloatArray:
         """The (T,) values of one channel."""
         return self.frames[:, int(self.index([name])[0])]
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import onnxruntime as ort
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import BundleError, MotiondError
 from motiond.models.bundle import npz_to_arrays, read_bundle
@@ -26,6 +26,7 @@ from motiond.models.matching import PrototypeMatcher
 from motiond.models.preprocess import Preprocessor
 from motiond.models.projection import load_session, run_projection, session_metadata
 from motiond.models.recognition import DescriptorSpec
+from motiond.types import FloatArray
 
 __all__ = [
     "MANIFEST_KIND",
@@ -110,7 +111,7 @@ class Recogniser:
         """``name``, ``version``, ``sha256``: the model map of published messages."""
         return {"name": self.name, "version": self.version, "sha256": self.sha256}
 
-    def project(self, features: ArrayLike) -> NDArray[np.float64]:
+    def project(self, features: ArrayLike) -> FloatArray:
         """Latent points of feature frames, one onnxruntime call.
 
         Parameters

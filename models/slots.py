@@ -10,9 +10,8 @@ rows, U distinct slots.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
-IntArray = NDArray[np.intp]
+from motiond.types import IntArray
 
 __all__ = ["occurrence_rank", "slot_runs"]
 
