@@ -82,8 +82,8 @@ from motiond.daemon.security import (
     start_authenticator,
 )
 from motiond.errors import ConfigError, MotiondError
+from motiond.models.matching import UNKNOWN
 from motiond.models.recogniser import Recogniser
-from motiond.models.recognition import UNKNOWN
 
 __all__ = ["EVICT_INTERVAL", "MAX_BATCH_MESSAGES", "POLL_MS", "Server", "main"]
 
