@@ -5,7 +5,13 @@ CMU 35_01, every 4th frame (N = 90), the 50 DOFs left after dropping the
 hand/finger/thumb/toe channels, root translations as forward frame
 differences after downsampling, mean subtracted, Q = 3, second-order
 dynamics with difference outputs, Linear+RBF dynamics kernel, 100 rounds x
-10 SCG iterations. The reference: about 22 s wall, objective about -1423.4.
+10 SCG iterations.
+
+The script prints absolute figures (wall seconds per fit, evaluations, the
+cost of one objective+gradient evaluation) beside the reference's, which
+were measured once, not by this script: Wang's MATLAB GPDM code under GNU
+Octave, on the development machine, on the same data (see
+docs/performance.md). No ratio is printed: the two were not timed together.
 
 Run from the repository root::
 
@@ -29,24 +35,28 @@ import contextlib  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from motiond.data import data_root  # noqa: E402
+from motiond.errors import SpecError  # noqa: E402
 from motiond.io.loader import load_motion  # noqa: E402
-from motiond.trainer.gpdm import (  # noqa: E402
-    GPDM,
+from motiond.trainer.gpdm import GPDM  # noqa: E402
+from motiond.trainer.gpdm_objective import (  # noqa: E402
     GPDMProblem,
     neg_log_posterior,
     objective_terms,
-    reference_poses,
 )
 
+# The reference's own run of this setting (Octave, measured once on the development
+# machine, not by this script): what it printed and what its profile showed.
 REFERENCE_SECONDS = 22.0
 REFERENCE_OBJECTIVE = -1423.4
 REFERENCE_EVALS = "1,100 objective + ~2,100 gradient evaluations"
+REFERENCE_EVAL_COST = "objective ~2.1 ms, gradient ~5.9 ms (minima)"
 
 # The reference fits X freely: no back-constraint (motiond's default) in either mode.
 MODES = {
@@ -58,6 +68,54 @@ MODES = {
 def _blas_one_thread() -> contextlib.AbstractContextManager[object]:
     limits: contextlib.AbstractContextManager[object] = threadpool_limits(limits=1, user_api="blas")
     return limits
+
+
+def reference_poses(frames: np.ndarray, channels: Sequence[str], step: int = 4) -> np.ndarray:
+    """Poses prepared the way the reference code's ``loadMocapData`` prepares CMU AMC data.
+
+    For the comparison with the reference only (the regression test in
+    tests/trainer/test_gpdm.py prepares its input the same way); production
+    uses :mod:`motiond.models.preprocess`:
+
+    1. drop the channels of rhand, rfingers, rthumb, lhand, lfingers,
+       lthumb, rtoes, ltoes (62 -> 50 values);
+    2. keep every ``step``-th frame, starting with the first;
+    3. replace root.tx, root.ty, root.tz by forward frame differences
+       ``p_{t+1} - p_t`` of the downsampled frames, the last row repeating
+       the one before (as the reference does);
+
+    angles stay in degrees. The mean is not subtracted (GPDM.fit does that).
+
+    Parameters
+    ----------
+    frames : (T, C) float array
+        CMU AMC frames (62 channels for the standard skeleton).
+    channels : sequence of C str
+        Their ``joint.axis`` names; must include root.tx, root.ty, root.tz.
+    step : int
+        Downsampling step (4: 120 -> 30 Hz).
+
+    Returns
+    -------
+    (ceil(T / step), C - dropped) float array
+        The kept channels in their original order.
+    """
+    excluded = ("rhand", "rfingers", "rthumb", "lhand", "lfingers", "lthumb", "rtoes", "ltoes")
+    f = np.asarray(frames, dtype=np.float64)
+    names = list(channels)
+    keep = [i for i, c in enumerate(names) if c.rpartition(".")[0] not in excluded]
+    kept = [names[i] for i in keep]
+    try:
+        root = [kept.index(c) for c in ("root.tx", "root.ty", "root.tz")]
+    except ValueError as exc:
+        raise SpecError("reference_poses needs root.tx, root.ty and root.tz channels") from exc
+    y = f[::step][:, keep].copy()
+    if y.shape[0] < 3:
+        raise SpecError(f"need at least 3 frames after downsampling, got {y.shape[0]}")
+    diff = np.diff(y[:, root], axis=0)
+    y[:-1, root] = diff
+    y[-1, root] = diff[-1]
+    return y
 
 
 def load_setting(path: Path) -> np.ndarray:
@@ -118,8 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     y = load_setting(path)
     print(f"data: {path}  N = {y.shape[0]}, D = {y.shape[1]}, Q = 3, second order, 100 x 10 SCG")
     print(
-        f"reference (Octave, this machine): ~{REFERENCE_SECONDS:.0f} s, objective "
-        f"{REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}"
+        f"reference (Octave, measured once on the development machine, not by this run): "
+        f"~{REFERENCE_SECONDS:.0f} s per fit, objective {REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}"
     )
     with _blas_one_thread():
         for mode in args.modes:
@@ -137,8 +195,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n[{mode}] warm_start={MODES[mode]['warm_start']}")
             print("  wall s per fit: " + ", ".join(f"{w:.3f}" for w in walls))
             print(
-                f"  min {min(walls):.3f} s, median {med:.3f} s -> "
-                f"{REFERENCE_SECONDS / med:.1f}x faster than the reference (median)"
+                f"  min {min(walls):.3f} s, median {med:.3f} s "
+                f"(reference: ~{REFERENCE_SECONDS:.0f} s, measured another day)"
+            )
+            print(
+                f"  {model.n_fev_} objective+gradient evaluations: "
+                f"{med / model.n_fev_ * 1e3:.3f} ms of fit wall time per evaluation"
             )
             print(
                 f"  objective {model.objective_:.4f} (reference {REFERENCE_OBJECTIVE}; "
@@ -168,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, m in (("initial", start), ("fitted", end)):
             cost = eval_cost(m.params_, m.problem_)
             print(f"\nobjective+gradient, {label} point: {cost * 1e6:.0f} us per evaluation")
-        print("(reference: objective ~2.1 ms, gradient ~5.9 ms, minima)")
+        print(f"(reference, measured another day: {REFERENCE_EVAL_COST})")
     return 0
 
 

@@ -71,14 +71,13 @@ from motiond.io.labels import read_index  # noqa: E402
 from motiond.io.loader import load_motion  # noqa: E402
 from motiond.models.motion import Motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
-from motiond.trainer.gpdm import (  # noqa: E402
-    GPDM,
-    REFINE_STEPS,
+from motiond.trainer.gpdm import GPDM, REFINE_STEPS  # noqa: E402
+from motiond.trainer.kernels import (  # noqa: E402
     kernel_regression_weights,
     median_inverse_width,
     pose_kernel,
+    sq_dists,
 )
-from motiond.trainer.kernels import sq_dists  # noqa: E402
 
 FloatArray = NDArray[np.float64]
 

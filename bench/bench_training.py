@@ -66,14 +66,8 @@ from motiond.trainer.classfit import (  # noqa: E402
     fit_class_models,
     format_summary,
 )
-from motiond.trainer.gpdm import (  # noqa: E402
-    ALPHA_INIT,
-    BETA_INIT,
-    GPDM,
-    GPDMProblem,
-    neg_log_posterior,
-    pack_params,
-)
+from motiond.trainer.gpdm import ALPHA_INIT, BETA_INIT, GPDM  # noqa: E402
+from motiond.trainer.gpdm_objective import GPDMProblem, neg_log_posterior, pack_params  # noqa: E402
 from motiond.trainer.segments import Segment, held_out_masks  # noqa: E402
 
 FloatArray = NDArray[np.float64]

@@ -21,7 +21,7 @@ weights:
    each window into every class's space, so the map must hold up on other
    classes' poses too, not only on the class's own.
 
-The reduced model's :meth:`~motiond.trainer.gpdm.GPDM.project` is the
+The reduced GPDM's :meth:`~motiond.trainer.gpdm.GPDM.project` is the
 reduced map; the bundle's graph, prototypes and thresholds are all built
 from it, so training and serving still agree exactly. Only the fitted
 latents ``X_`` (``latents.npz``) keep the full map's values.
@@ -33,13 +33,12 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import ConfigError, NotFittedError
-from motiond.trainer.gpdm import GPDM, pose_kernel
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.kernels import pose_kernel
+from motiond.types import IntArray
 
 __all__ = ["CentreReduction", "pivoted_cholesky_order", "reduce_centres"]
 
@@ -88,7 +87,7 @@ def pivoted_cholesky_order(kernel: ArrayLike, max_pivots: int) -> IntArray:
 
 @dataclass(frozen=True)
 class CentreReduction:
-    """What :func:`reduce_centres` did to one model.
+    """What :func:`reduce_centres` did to one GPDM.
 
     Attributes
     ----------
@@ -118,9 +117,9 @@ def reduce_centres(model: GPDM, poses: ArrayLike, max_centres: int) -> tuple[GPD
     poses : (P, D) float array
         Poses the reduced map is fitted to reproduce, preprocessed like the
         training poses and not centred (what :meth:`GPDM.project` takes); P >=
-        ``max_centres``. Include the model's own training poses.
+        ``max_centres``. Include the GPDM's own training poses.
     max_centres : int
-        M >= 1. A model with at most M centres is returned as it is.
+        M >= 1. A GPDM with at most M centres is returned as it is.
 
     Returns
     -------
@@ -134,7 +133,7 @@ def reduce_centres(model: GPDM, poses: ArrayLike, max_centres: int) -> tuple[GPD
     ConfigError
         ``max_centres`` < 1, or fewer poses than centres to fit.
     NotFittedError
-        An unfitted model.
+        An unfitted GPDM.
     """
     if not isinstance(max_centres, int) or isinstance(max_centres, bool) or max_centres < 1:
         raise ConfigError(f"max_centres must be a positive integer, got {max_centres!r}")

@@ -1,6 +1,9 @@
 """Kernel matrices and Cholesky helpers shared by the GPDM trainer and its projections.
 
-Two kernels, named as in Wang, Fleet & Hertzmann (TPAMI 2008):
+This is the one place that states the hyperparameter order: every ``beta``
+and ``alpha`` in the trainer (initial values, fitted attributes, the flat
+parameter vector) follows it. Two kernels over latent points, named as in
+Wang, Fleet & Hertzmann (TPAMI 2008):
 
 * the reconstruction kernel, RBF plus noise, with ``beta = (inverse width,
   RBF variance, noise precision)``::
@@ -14,24 +17,34 @@ Two kernels, named as in Wang, Fleet & Hertzmann (TPAMI 2008):
 
 The functions here return the noise-free part (cross-covariances); the noise
 term only ever enters the diagonal of a training matrix.
+
+One kernel over poses, the *pose kernel* ``exp(-gamma / 2 |y - y'|^2)``
+(:func:`pose_kernel`, an RBF of unit variance), makes the projection of new
+poses ``x* = k(y*, centres) A``: the back-constraint of a back-constrained
+GPDM, or the kernel regression onto a free GPDM's latents
+(:func:`kernel_regression_weights`); its inverse width ``gamma`` is the
+median heuristic by default (:func:`median_inverse_width`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
-from motiond.errors import KernelMatrixError
-
-FloatArray = NDArray[np.float64]
+from motiond.errors import KernelMatrixError, SpecError
+from motiond.types import FloatArray
 
 __all__ = [
     "KernelMatrixError",
     "cholesky_jittered",
     "cholesky_upper",
+    "kernel_regression_weights",
     "linear_rbf",
+    "median_inverse_width",
+    "pose_kernel",
     "rbf",
+    "ridge_solve",
     "sq_dists",
 ]
 
@@ -41,6 +54,7 @@ JITTER_TRIES = 8
 JITTER_START = 1e-6
 
 _potrf = lapack.dpotrf
+_potrs = lapack.dpotrs
 
 
 def sq_dists(a: FloatArray, b: FloatArray | None = None) -> FloatArray:
@@ -167,3 +181,104 @@ def cholesky_jittered(k: FloatArray, *, lower: bool = False) -> tuple[FloatArray
 def cholesky_upper(k: FloatArray) -> tuple[FloatArray, float]:
     """Upper Cholesky factor ``u`` (``u.T @ u = k + jitter I``) and the jitter used."""
     return cholesky_jittered(k, lower=False)
+
+
+def ridge_solve(k: FloatArray, rhs: FloatArray, ridge: float) -> FloatArray:
+    """``(k + ridge I)^-1 rhs`` by Cholesky (more jitter only if ``k + ridge I`` does not factor).
+
+    Parameters
+    ----------
+    k : (M, M) float array
+        Symmetric kernel matrix (not modified).
+    rhs : (M, Q) float array
+    ridge : float
+        Added to the diagonal.
+
+    Returns
+    -------
+    (M, Q) float array
+    """
+    kk = k.copy()
+    kk.flat[:: k.shape[0] + 1] += ridge
+    u, _ = cholesky_upper(kk)
+    out, info = _potrs(u, rhs, lower=0)
+    if info != 0:  # pragma: no cover
+        raise KernelMatrixError(f"LAPACK dpotrs failed (info={info})")
+    return np.ascontiguousarray(out)
+
+
+# --------------------------------------------------------------------------- poses
+
+
+def median_inverse_width(poses: ArrayLike) -> float:
+    """Inverse width ``1 / median |y_i - y_j|^2`` (i < j) of a pose kernel: the median heuristic.
+
+    Parameters
+    ----------
+    poses : (N, D) float array
+
+    Returns
+    -------
+    float
+        1.0 if all poses coincide.
+    """
+    y = np.asarray(poses, dtype=np.float64)
+    r = sq_dists(y)[np.triu_indices(y.shape[0], 1)]
+    r = r[r > 0]
+    return 1.0 / float(np.median(r)) if r.size else 1.0
+
+
+def pose_kernel(a: ArrayLike, b: ArrayLike | None, inverse_width: float) -> FloatArray:
+    """Back-constraint kernel ``exp(-inverse_width / 2 |a_i - b_j|^2)`` between poses.
+
+    Parameters
+    ----------
+    a : (M, D) float array
+    b : (N, D) float array or None (None: ``a``)
+    inverse_width : float
+
+    Returns
+    -------
+    (M, N) float array
+    """
+    aa = np.asarray(a, dtype=np.float64)
+    bb = None if b is None else np.asarray(b, dtype=np.float64)
+    k: FloatArray = rbf(aa, bb, np.array([inverse_width, 1.0, 1.0]))
+    return k
+
+
+def kernel_regression_weights(
+    centres: ArrayLike, latents: ArrayLike, inverse_width: float, ridge: float
+) -> FloatArray:
+    """Weights A of the kernel regression ``x* = k(y*, centres) A`` onto given latents.
+
+    ``A = (K + ridge I)^-1 X`` with ``K`` the pose kernel (:func:`pose_kernel`)
+    between the centres: the projection of a freely fitted GPDM. The pose
+    kernel has a unit diagonal, so ``ridge`` is relative to it; as ridge -> 0
+    the map interpolates (``K A -> X``) as far as K's conditioning allows.
+
+    Parameters
+    ----------
+    centres : (M, D) float array
+        Centred training poses.
+    latents : (M, Q) float array
+        Their latent points.
+    inverse_width : float
+        Of the pose kernel.
+    ridge : float
+        Non-negative; added to K's diagonal (more jitter only if K + ridge I
+        does not factor).
+
+    Returns
+    -------
+    (M, Q) float array
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    x = np.asarray(latents, dtype=np.float64)
+    if c.ndim != 2 or x.ndim != 2 or x.shape[0] != c.shape[0]:
+        raise SpecError(
+            f"need centres (M, D) and latents (M, Q) with the same M, got {c.shape} and {x.shape}"
+        )
+    if not ridge >= 0:
+        raise SpecError(f"ridge must be non-negative, got {ridge}")
+    return ridge_solve(pose_kernel(c, None, inverse_width), x, ridge)

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from motiond.errors import ConfigError, NotFittedError
 from motiond.trainer.centres import pivoted_cholesky_order, reduce_centres
-from motiond.trainer.gpdm import GPDM, pose_kernel
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.kernels import pose_kernel
 
 
 def _motion(n: int, d: int = 8, seed: int = 0, phase: float = 0.0) -> np.ndarray:

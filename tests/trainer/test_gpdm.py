@@ -1,76 +1,67 @@
-"""Tests of the GPDM trainer: objective, gradient, fitting, interruption, real data."""
+"""Tests of the GPDM estimator: fitting, projection, interruption, real data."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from motiond.errors import NotFittedError, SpecError
-from motiond.trainer import gpdm
-from motiond.trainer.gpdm import (
-    GPDM,
-    HYPER_MAX,
-    HYPER_MIN,
-    GPDMProblem,
-    back_constrained_objective,
-    dynamics_io,
-    neg_log_posterior,
-    objective_terms,
-    optimal_w,
-    pack_params,
-    pose_kernel,
-    reference_poses,
-    scg,
-    unpack_params,
-)
-from motiond.trainer.kernels import KernelMatrixError, cholesky_upper, linear_rbf, rbf
-
-LOG_2PI = math.log(2 * math.pi)
+from motiond.trainer import gpdm, gpdm_objective
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.gpdm_objective import HYPER_MAX, HYPER_MIN, neg_log_posterior
+from motiond.trainer.kernels import pose_kernel
 
 
-def _random_problem(
-    rng: np.random.Generator,
-    lengths: tuple[int, ...],
-    d: int,
-    q: int,
-    order: int,
-    balanced: bool,
-    fix: bool,
-) -> tuple[np.ndarray, GPDMProblem]:
-    n = sum(lengths)
-    y = rng.standard_normal((n, d))
-    y -= y.mean(axis=0)
-    problem = GPDMProblem(
-        y=y,
-        lengths=lengths,
-        n_latent=q,
-        order=order,
-        w=rng.uniform(0.5, 2.0, d),
-        balance=d / q if balanced else 1.0,
-        fix_rbf_variance=fix,
-    )
-    params = pack_params(
-        rng.standard_normal((n, q)), rng.uniform(0.3, 3.0, 3), rng.uniform(0.3, 3.0, 4)
-    )
-    return params, problem
+def _reference_poses(frames: np.ndarray, channels: Sequence[str], step: int = 4) -> np.ndarray:
+    """Poses prepared the way the reference code's ``loadMocapData`` prepares CMU AMC data.
 
+    The input of the regression test against the reference (the same
+    preparation as ``bench/bench_gpdm.py``'s; production uses
+    :mod:`motiond.models.preprocess`):
 
-def _central_differences(params: np.ndarray, problem: GPDMProblem, h: float = 1e-6) -> np.ndarray:
-    num = np.empty_like(params)
-    for i in range(params.size):
-        step = np.zeros_like(params)
-        step[i] = h
-        hi = neg_log_posterior(params + step, problem)[0]
-        lo = neg_log_posterior(params - step, problem)[0]
-        num[i] = (hi - lo) / (2 * h)
-    return num
+    1. drop the channels of rhand, rfingers, rthumb, lhand, lfingers,
+       lthumb, rtoes, ltoes (62 -> 50 values);
+    2. keep every ``step``-th frame, starting with the first;
+    3. replace root.tx, root.ty, root.tz by forward frame differences
+       ``p_{t+1} - p_t`` of the downsampled frames, the last row repeating
+       the one before (as the reference does);
 
+    angles stay in degrees. The mean is not subtracted (GPDM.fit does that).
 
-def _rel_err(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
+    Parameters
+    ----------
+    frames : (T, C) float array
+        CMU AMC frames (62 channels for the standard skeleton).
+    channels : sequence of C str
+        Their ``joint.axis`` names; must include root.tx, root.ty, root.tz.
+    step : int
+        Downsampling step (4: 120 -> 30 Hz).
+
+    Returns
+    -------
+    (ceil(T / step), C - dropped) float array
+        The kept channels in their original order.
+    """
+    excluded = ("rhand", "rfingers", "rthumb", "lhand", "lfingers", "lthumb", "rtoes", "ltoes")
+    f = np.asarray(frames, dtype=np.float64)
+    names = list(channels)
+    keep = [i for i, c in enumerate(names) if c.rpartition(".")[0] not in excluded]
+    kept = [names[i] for i in keep]
+    try:
+        root = [kept.index(c) for c in ("root.tx", "root.ty", "root.tz")]
+    except ValueError as exc:
+        raise SpecError("_reference_poses needs root.tx, root.ty and root.tz channels") from exc
+    y = f[::step][:, keep].copy()
+    if y.shape[0] < 3:
+        raise SpecError(f"need at least 3 frames after downsampling, got {y.shape[0]}")
+    diff = np.diff(y[:, root], axis=0)
+    y[:-1, root] = diff
+    y[-1, root] = diff[-1]
+    return y
 
 
 def _smooth_motion(n: int = 40, d: int = 6, seed: int = 0, phase: float = 0.0) -> np.ndarray:
@@ -80,245 +71,11 @@ def _smooth_motion(n: int = 40, d: int = 6, seed: int = 0, phase: float = 0.0) -
     return np.column_stack(cols) + 0.05 * rng.standard_normal((n, d))
 
 
-# --------------------------------------------------------------------------- gradient
-
-
-@pytest.mark.parametrize(
-    ("lengths", "d", "q", "order", "balanced", "fix"),
-    [
-        ((15,), 5, 3, 1, False, False),
-        ((16,), 4, 2, 2, False, False),
-        ((12,), 6, 3, 2, True, False),
-        ((14,), 5, 3, 1, True, True),
-        ((8, 9), 4, 2, 1, False, True),
-        ((7, 6, 7), 5, 3, 2, False, True),
-        ((9, 11), 6, 2, 2, True, False),
-        ((10, 10), 4, 3, 1, True, False),
-    ],
-)
-def test_gradient_matches_central_differences(
-    lengths: tuple[int, ...], d: int, q: int, order: int, balanced: bool, fix: bool
-) -> None:
-    rng = np.random.default_rng(sum(lengths) * 31 + d * 7 + q + order)
-    params, problem = _random_problem(rng, lengths, d, q, order, balanced, fix)
-    _, grad = neg_log_posterior(params, problem)
-    num = _central_differences(params, problem)
-    nq = sum(lengths) * q
-    assert _rel_err(grad[:nq], num[:nq]) < 1e-5
-    assert _rel_err(grad[nq + 3 :], num[nq + 3 :]) < 1e-5  # ln alpha
-    free = [0, 2] if fix else [0, 1, 2]
-    lb = slice(nq, nq + 3)
-    assert _rel_err(grad[lb][free], num[lb][free]) < 1e-5  # ln beta
-    if fix:
-        assert grad[nq + 1] == 0.0
-        assert abs(num[nq + 1]) > 1e-3  # the held variance does have a slope
-
-
-@pytest.mark.parametrize("order", [1, 2])
-def test_back_constrained_gradient_matches_central_differences(order: int) -> None:
-    rng = np.random.default_rng(20 + order)
-    params, problem = _random_problem(rng, (9, 8), 5, 2, order, False, True)
-    k_bc = pose_kernel(problem.y, problem.y[::2], 0.3)  # 17 poses, 9 centres
-    p = np.concatenate([rng.standard_normal(9 * 2), params[17 * 2 :]])
-    value, grad = back_constrained_objective(p, problem, k_bc)
-    x = (k_bc @ p[:18].reshape(9, 2)).ravel()
-    assert value == pytest.approx(
-        neg_log_posterior(np.concatenate([x, p[18:]]), problem)[0], rel=1e-12
-    )
-    num = np.empty_like(p)
-    for i in range(p.size):
-        step = np.zeros_like(p)
-        step[i] = 1e-6
-        hi = back_constrained_objective(p + step, problem, k_bc)[0]
-        lo = back_constrained_objective(p - step, problem, k_bc)[0]
-        num[i] = (hi - lo) / 2e-6
-    assert _rel_err(grad[:18], num[:18]) < 1e-5
-    hyper = [18, 20, 21, 22, 23, 24]  # all but the held RBF variance (index 19)
-    assert _rel_err(grad[hyper], num[hyper]) < 1e-5
-    assert grad[19] == 0.0
-
-
-def test_gradient_of_clipped_hyperparameter_is_zero_and_value_uses_the_bound() -> None:
-    rng = np.random.default_rng(3)
-    params, problem = _random_problem(rng, (12,), 4, 2, 2, False, False)
-    nq = 24
-    inside = params.copy()
-    inside[nq + 6] = math.log(HYPER_MAX)
-    outside = params.copy()
-    outside[nq + 6] = math.log(HYPER_MAX) + 2.0
-    f_in, _ = neg_log_posterior(inside, problem)
-    f_out, g_out = neg_log_posterior(outside, problem)
-    assert f_out == pytest.approx(f_in, rel=1e-12)
-    assert g_out[nq + 6] == 0.0
-    _, _, alpha = unpack_params(outside, 12, 2)
-    assert alpha[3] == pytest.approx(HYPER_MAX)
-
-
-# --------------------------------------------------------------------------- objective
-
-
-def _direct_dynamics(x: np.ndarray, lengths: list[int], order: int, alpha: np.ndarray, lam: float):
-    """Dynamics term from pairs built sequence by sequence, with a dense solve."""
-    ins, outs, starts = [], [], []
-    pos = 0
-    for t in lengths:
-        seq = x[pos : pos + t]
-        if order == 1:
-            ins.append(seq[:-1])
-            outs.append(seq[1:])
-        else:
-            ins.append(np.hstack([seq[1:-1], seq[:-2]]))
-            outs.append(seq[2:] - seq[1:-1])
-        starts.append(seq)
-        pos += t
-    xin, xout = np.vstack(ins), np.vstack(outs)
-    q = x.shape[1]
-    k = linear_rbf(xin, None, alpha) + np.eye(len(xin)) / alpha[3]
-    _, logdet = np.linalg.slogdet(k)
-    fit = np.sum(xout * np.linalg.solve(k, xout))
-    inner = 0.5 * q * len(xin) * LOG_2PI + 0.5 * q * logdet + 0.5 * fit
-    for seq in starts:
-        inner += 0.5 * q * LOG_2PI + 0.5 * seq[0] @ seq[0]
-        if order == 2:
-            dx = seq[1] - seq[0]
-            inner += 0.5 * q * LOG_2PI + 0.5 * dx @ dx
-    return lam * inner
-
-
-@pytest.mark.parametrize("order", [1, 2])
-def test_dynamics_pairs_never_cross_a_sequence_boundary(order: int) -> None:
-    rng = np.random.default_rng(order)
-    lengths = [6, 9, 5]
-    x = rng.standard_normal((sum(lengths), 3))
-    xin, xout = dynamics_io(x, lengths, order)
-    parts = []
-    pos = 0
-    for t in lengths:
-        parts.append(dynamics_io(x[pos : pos + t], [t], order))
-        pos += t
-    assert np.array_equal(xin, np.vstack([p[0] for p in parts]))
-    assert np.array_equal(xout, np.vstack([p[1] for p in parts]))
-    assert len(xin) == sum(lengths) - order * len(lengths)
-    # Concatenated as one sequence there would be pairs across the joins.
-    xin_joined, _ = dynamics_io(x, [sum(lengths)], order)
-    assert len(xin_joined) == len(xin) + order * (len(lengths) - 1)
-
-
-@pytest.mark.parametrize(("order", "balanced"), [(1, False), (2, False), (2, True)])
-def test_objective_terms_match_a_direct_computation(order: int, balanced: bool) -> None:
-    rng = np.random.default_rng(10 + order)
-    lengths = (9, 7)
-    params, problem = _random_problem(rng, lengths, 5, 3, order, balanced, True)
-    n, d, q = 16, 5, 3
-    x, beta, alpha = unpack_params(params, n, q)
-    terms = objective_terms(params, problem)
-
-    ky = rbf(x, None, beta) + np.eye(n) / beta[2]
-    yw = problem.y * problem.w
-    _, logdet = np.linalg.slogdet(ky)
-    w, kappa = problem.w, problem.kappa
-    rec = (
-        0.5 * d * n * LOG_2PI
-        + 0.5 * d * logdet
-        + 0.5 * np.sum(yw * np.linalg.solve(ky, yw))
-        - n * np.sum(np.log(w))
-        - d * math.log(2)
-        + 0.5 * d * math.log(2 * math.pi * kappa**2)
-        + 0.5 * np.sum(w**2) / kappa**2
-    )
-    lam = d / q if balanced else 1.0
-    dyn = _direct_dynamics(x, list(lengths), order, alpha, lam)
-    prior = np.sum(np.log(beta)) + np.sum(np.log(alpha))
-    assert terms["reconstruction"] == pytest.approx(rec, rel=1e-10)
-    assert terms["dynamics"] == pytest.approx(dyn, rel=1e-10)
-    assert terms["prior"] == pytest.approx(prior, rel=1e-12)
-    assert terms["total"] == pytest.approx(rec + dyn + prior, rel=1e-10)
-    assert neg_log_posterior(params, problem)[0] == pytest.approx(terms["total"], rel=1e-12)
-
-
-def test_moving_one_sequence_changes_the_dynamics_only_through_the_shared_kernel() -> None:
-    # With the RBF and linear parts switched off (alpha_1 = alpha_3 = 1e-6) K_X is
-    # almost diagonal, so the dynamics term must split into per-sequence sums.
-    rng = np.random.default_rng(5)
-    lengths = [8, 10]
-    x = rng.standard_normal((18, 2))
-    alpha = np.array([HYPER_MIN, 1.0, HYPER_MIN, 4.0])
-    joint = _direct_dynamics(x, lengths, 2, alpha, 1.0)
-    y = rng.standard_normal((18, 3))
-    y -= y.mean(axis=0)
-    problem = GPDMProblem(y=y, lengths=tuple(lengths), n_latent=2, order=2, fix_rbf_variance=True)
-    params = pack_params(x, [1.0, 1.0, math.e], alpha)
-    ours = objective_terms(params, problem)["dynamics"]
-    split = _direct_dynamics(x[:8], [8], 2, alpha, 1.0) + _direct_dynamics(
-        x[8:], [10], 2, alpha, 1.0
-    )
-    assert ours == pytest.approx(joint, rel=1e-10)
-    assert ours == pytest.approx(split, rel=1e-5)
-
-
-def test_optimal_w_is_the_closed_form_minimiser() -> None:
-    rng = np.random.default_rng(7)
-    params, problem = _random_problem(rng, (14,), 5, 3, 2, False, True)
-    x, beta, _ = unpack_params(params, 14, 3)
-    w = optimal_w(params, problem)
-    ky = rbf(x, None, beta) + np.eye(14) / beta[2]
-    quad = np.einsum("nd,nd->d", problem.y, np.linalg.solve(ky, problem.y))
-    assert np.allclose(w, np.sqrt(14 / (quad + 1 / problem.kappa**2)), rtol=1e-10)
-    best = neg_log_posterior(params, problem.with_w(w))[0]
-    for factor in (0.98, 1.02):
-        for k in range(5):
-            other = w.copy()
-            other[k] *= factor
-            assert neg_log_posterior(params, problem.with_w(other))[0] > best
-
-
-# --------------------------------------------------------------------------- numerics
-
-
-def test_cholesky_adds_jitter_to_a_singular_matrix() -> None:
-    x = np.repeat(np.linspace(0, 1, 6)[:, None], 2, axis=0)  # every frame twice
-    k = rbf(x, None, np.array([1.0, 1.0, 1.0]))  # no noise: exactly singular
-    u, jitter = cholesky_upper(k)
-    assert jitter > 0
-    assert np.allclose(u.T @ u, k + jitter * np.eye(len(k)), atol=1e-10)
-    with pytest.raises(KernelMatrixError):
-        cholesky_upper(np.full((3, 3), np.nan))
-
-
-def test_objective_survives_a_near_singular_dynamics_kernel() -> None:
-    rng = np.random.default_rng(11)
-    base = rng.standard_normal((6, 2)) * 1e3
-    x = np.repeat(base, 3, axis=0)  # frames repeated: K_X nearly rank deficient
-    y = rng.standard_normal((18, 4))
-    y -= y.mean(axis=0)
-    problem = GPDMProblem(y=y, lengths=(18,), n_latent=2, order=2)
-    params = pack_params(x, [1.0, 1.0, math.e], [HYPER_MAX, HYPER_MIN, HYPER_MAX, HYPER_MAX])
-    terms = objective_terms(params, problem)
-    assert terms["jitter_x"] > 0
-    value, grad = neg_log_posterior(params, problem)
-    assert math.isfinite(value)
-    assert np.all(np.isfinite(grad))
-
-
 def test_fit_on_duplicated_frames_finishes_with_finite_objective() -> None:
     y = np.repeat(_smooth_motion(15, 5), 2, axis=0)
     model = GPDM(n_rounds=10).fit(y)
     assert math.isfinite(model.objective_)
     assert np.all(np.isfinite(model.X_))
-
-
-def test_scg_minimises_a_quadratic() -> None:
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((8, 8))
-    h = a @ a.T + 0.5 * np.eye(8)
-    b = rng.standard_normal(8)
-
-    def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
-        return 0.5 * v @ h @ v - b @ v, h @ v - b
-
-    res = scg(fun, np.zeros(8), n_iter=200, tol_x=1e-12, tol_f=1e-14)
-    assert np.allclose(res.x, np.linalg.solve(h, b), atol=1e-6)
-    assert res.converged
 
 
 # --------------------------------------------------------------------------- fitting
@@ -450,7 +207,7 @@ def test_interrupt_inside_a_round_keeps_the_best_point_seen(
     y = _smooth_motion(seed=8)
     start = GPDM(n_rounds=0).fit(y).objective_
     calls = {"n": 0}
-    real = gpdm._evaluate
+    real = gpdm_objective._evaluate
 
     def flaky(*args: object, **kwargs: object):  # type: ignore[no-untyped-def]
         calls["n"] += 1
@@ -458,7 +215,7 @@ def test_interrupt_inside_a_round_keeps_the_best_point_seen(
             raise KeyboardInterrupt
         return real(*args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(gpdm, "_evaluate", flaky)
+    monkeypatch.setattr(gpdm_objective, "_evaluate", flaky)
     model = GPDM(n_rounds=10).fit(y)
     monkeypatch.undo()
     assert model.interrupted_
@@ -503,7 +260,7 @@ def test_reference_poses_follow_the_reference_data_handling() -> None:
     channels = ["root.tx", "root.ty", "root.tz", "root.rx", "lhand.rx", "lfemur.rx", "rtoes.rx"]
     t = np.arange(13, dtype=float)
     frames = np.column_stack([t**2, 2 * t, -t, np.sin(t), t, 3 * t, t])
-    y = reference_poses(frames, channels, step=4)
+    y = _reference_poses(frames, channels, step=4)
     kept = frames[::4][:, [0, 1, 2, 3, 5]]
     assert y.shape == (4, 5)
     assert np.array_equal(y[:, 3:], kept[:, 3:])
@@ -520,7 +277,7 @@ def test_cmu_35_01_reference_setting(cmu_dir: Path) -> None:
     from motiond.io.loader import load_motion
 
     motion = load_motion(cmu_dir / "35" / "35_01.amc")
-    y = reference_poses(motion.frames, motion.channels, step=4)
+    y = _reference_poses(motion.frames, motion.channels, step=4)
     assert y.shape == (90, 50)
     # The reference fits X freely (no back-constraint).
     model = GPDM(

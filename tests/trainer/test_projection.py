@@ -1,8 +1,8 @@
 """Tests of projecting unseen frames: back-constraint, kernel regression, refinement.
 
-The back-constraint's objective gradient is checked in ``test_gpdm.py``
+The back-constraint's objective gradient is checked in ``test_gpdm_objective.py``
 (``test_back_constrained_gradient_matches_central_differences``), and its
-exact reproduction on synthetic data there too; these tests use real CMU
+exact reproduction on synthetic data in ``test_gpdm.py``; these tests use real CMU
 trials at 40 Hz: a walk of subject 16 fitted on 16_15, with 16_16 (same
 subject, same class) held back.
 """
@@ -19,13 +19,8 @@ from motiond.errors import SpecError
 from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
 from motiond.trainer import gpdm
-from motiond.trainer.gpdm import (
-    DEFAULT_BACK_CONSTRAINT,
-    GPDM,
-    kernel_regression_weights,
-    median_inverse_width,
-    pose_kernel,
-)
+from motiond.trainer.gpdm import DEFAULT_BACK_CONSTRAINT, GPDM
+from motiond.trainer.kernels import kernel_regression_weights, median_inverse_width, pose_kernel
 
 # Fewer rounds than the default 100 keep the file fast; the bench uses 100.
 ROUNDS = 20
