@@ -9,7 +9,8 @@ developed against (:func:`motiond.trainer.folds.subject_folds`; nine classes,
 - per fold, one ``Preprocessor(target_rate=40)`` is fitted on the fold's
   training files only and applied to its training and test files;
 - each trial is cut into 1 s windows (40 frames) every 0.25 s (10 frames),
-  exactly the windows a stream would classify (:mod:`motiond.trainer.windows`);
+  exactly the windows a stream would classify (window j holds frames
+  ``j*hop .. j*hop + W - 1``, the rule of the models' ``window_sums``);
 - **raw 1-NN**: a window is the flattened (40 x 50) vector; its label is the
   training window at the smallest Euclidean distance, all test windows of a
   fold at once via ``|a|^2 - 2 a.b + |b|^2`` (one matmul);
@@ -51,6 +52,7 @@ from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from numpy.lib.stride_tricks import sliding_window_view  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from motiond.data import data_root  # noqa: E402
@@ -60,7 +62,6 @@ from motiond.models.motion import Motion  # noqa: E402
 from motiond.models.preprocess import Preprocessor  # noqa: E402
 from motiond.trainer.folds import Fold, subject_folds  # noqa: E402
 from motiond.trainer.scores import classification_report, file_accuracy  # noqa: E402
-from motiond.trainer.windows import sliding_windows  # noqa: E402
 
 FloatArray = NDArray[np.float64]
 
@@ -85,13 +86,25 @@ class Pooled:
         self.files += list(files)
 
 
+def sliding_windows(frames: FloatArray, window: int, hop: int) -> FloatArray:
+    """(n, W, F) windows ``frames[j*hop : j*hop + W]`` of (T, F) frames, as a stream cuts them.
+
+    ``n = (T - W) // hop + 1`` (0 when T < W): a trailing partial hop is
+    dropped, as a stream would not have classified it yet. A read-only view.
+    """
+    if frames.shape[0] < window:
+        return np.empty((0, window, frames.shape[1]), dtype=frames.dtype)
+    # sliding_window_view gives (T - W + 1, F, W); move the window axis before F.
+    return np.swapaxes(sliding_window_view(frames, window, axis=0)[::hop], 1, 2)
+
+
 def windows_of(
     spec: Preprocessor, motions: dict[str, Motion], files: Sequence[str], labels: dict[str, str]
 ) -> tuple[FloatArray, list[str], list[str]]:
     """(n, W, F) windows of ``files`` through ``spec``, with each window's label and file."""
     chunks, ys, fs = [], [], []
     for f in files:
-        w, _ = sliding_windows(spec.transform(motions[f]), WINDOW, HOP)
+        w = sliding_windows(spec.transform(motions[f]), WINDOW, HOP)
         chunks.append(w)
         ys += [labels[f]] * len(w)
         fs += [f] * len(w)
