@@ -31,8 +31,7 @@ from motiond.models.preprocess import Preprocessor
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.parallel import run_parallel
 from motiond.trainer.pca import PCALatent
-
-FloatArray = NDArray[np.float64]
+from motiond.types import FloatArray
 
 INVARIANT_NAMES = ("m0", "m1", "m2", "m3")
 JSON_VERSION = 1

@@ -9,11 +9,9 @@ the latent curve.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from motiond.errors import NotFittedError, SpecError
-
-FloatArray = NDArray[np.float64]
+from motiond.types import FloatArray
 
 
 class PCALatent:

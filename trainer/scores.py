@@ -30,14 +30,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import SpecError
+from motiond.types import FloatArray, IntArray
 
 __all__ = ["Report", "classification_report", "file_accuracy", "majority_vote"]
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 @dataclass(frozen=True)

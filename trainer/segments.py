@@ -45,15 +45,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from motiond.errors import ConfigError, SpecError
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
+from motiond.types import BoolArray, FloatArray
+from motiond.validation import check_int
 
 __all__ = [
     "DEFAULT_MIN_SEGMENT_FRAMES",
@@ -83,12 +80,6 @@ class Segment:
     def n_frames(self) -> int:
         """Frames in the segment, ``stop - start``."""
         return self.stop - self.start
-
-
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _check_lengths(lengths: Sequence[int]) -> list[int]:
@@ -145,11 +136,11 @@ def select_segments(
         If no trial has ``min_frames`` frames.
     """
     t_all = _check_lengths(lengths)
-    budget = _check_int("max_frames", max_frames, 1)
-    min_len = _check_int("min_frames", min_frames, 1)
-    _check_int("seed", seed, 0)
-    seg_max = _check_int("segment_frames", segment_frames, min_len)
-    seg_min = _check_int("min_segment_frames", min_segment_frames, min_len)
+    budget = check_int("max_frames", max_frames, 1, error=ConfigError)
+    min_len = check_int("min_frames", min_frames, 1, error=ConfigError)
+    check_int("seed", seed, 0, error=ConfigError)
+    seg_max = check_int("segment_frames", segment_frames, min_len, error=ConfigError)
+    seg_min = check_int("min_segment_frames", min_segment_frames, min_len, error=ConfigError)
     if seg_min > seg_max:
         raise ConfigError(
             f"min_segment_frames ({seg_min}) must not exceed segment_frames ({seg_max})"

@@ -47,7 +47,7 @@ import numpy as np
 from motiond import __version__
 from motiond.errors import ConfigError
 from motiond.io.labels import read_index
-from motiond.io.loader import load_motion
+from motiond.io.loader import SUPPORTED_SUFFIXES, load_motion
 from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
@@ -91,8 +91,6 @@ PROJECTION_CENTRES = 200
 _REDUCE_FIT_POSES = 20_000
 SKELETON_LABEL = "skeleton"
 SHARED_SPACE = "shared"
-#: Suffixes of motion files found in class folders.
-MOTION_SUFFIXES = (".amc", ".bvh", ".csv", ".npz", ".npy")
 
 
 @dataclass(frozen=True)
@@ -309,7 +307,7 @@ def find_labelled(
     else:
         for sub in sorted(p for p in root.iterdir() if p.is_dir()):
             for f in sorted(sub.rglob("*")):
-                if f.suffix.lower() in MOTION_SUFFIXES and f.is_file():
+                if f.suffix.lower() in SUPPORTED_SUFFIXES and f.is_file():
                     items.append(LabelledFile(f, sub.name, str(f.parent.relative_to(root))))
     present = list(dict.fromkeys(it.label for it in items))
     if classes:
@@ -425,9 +423,9 @@ def train(
         Already loaded motions (others are loaded).
     model_cache : dict, optional
         Reuse of class GPDMs across calls (cross-validation): keyed by the
-        space, its sorted training files and the GPDM settings. A class model
+        space, its sorted training files and the GPDM settings. A class GPDM
         depends only on its own trials: each GPDM subtracts its own mean of
-        the features the Preprocessor centred (its scale is 1), so a model
+        the features the Preprocessor centred (its scale is 1), so a GPDM
         fitted under another call's preprocessing mean is reused with its
         ``mean_`` moved by the difference of the two means.
     """
