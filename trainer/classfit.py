@@ -1,6 +1,6 @@
 """One GPDM per motion class, fitted in parallel on a frame budget per class.
 
-The recogniser keeps one GPDM latent space per class. An exact GPDM costs
+The recogniser keeps one latent space per class, each with its class GPDM. An exact GPDM costs
 O(N^3) per objective evaluation (about 2,100 evaluations per default fit), so
 a class is fitted on at most ``max_frames`` of its frames: contiguous segments
 of its trials chosen by :func:`motiond.trainer.segments.select_segments`, each
@@ -9,23 +9,16 @@ rate and never across a gap. Classes within the budget keep every frame.
 
 All classes share one input space: the poses must come from a single
 :class:`~motiond.models.preprocess.Preprocessor` fitted on all training
-motions, which is kept with the models. The fits are independent and run
+motions, which is kept with the class GPDMs. The fits are independent and run
 through :func:`motiond.trainer.parallel.run_parallel` (local processes or a
 Dask scheduler); each worker receives plain arrays and settings and returns
 the fitted :class:`~motiond.trainer.gpdm.GPDM`.
 
 The default budget, :data:`DEFAULT_MAX_FRAMES` = 400 frames (10 s at 40 Hz),
-comes from ``bench/bench_training.py`` on this two-core machine. One exact
-evaluation costs about 12 / 59 / 343 ms at N = 400 / 800 / 1600 (N^2.4-2.6
-here, N^3 asymptotically), so a default fit (about 2,100 evaluations) takes
-about 25 s at N = 400, 60 s at 600 and 2 minutes at 800 on one core. All ten
-CMU development classes then train in about 4 minutes at 400 with two workers,
-even with another CPU-bound job on the machine, against about 9.5 minutes at
-600 (too close to a 10-minute limit) and more than 10 at 800. What the extra
-frames buy, on held-out frames of four long classes (30 rounds): a relative
-reconstruction RMSE at the nearest training latent of about 0.70 / 0.59 /
-0.51 / 0.46 at 200 / 400 / 600 / 800 frames, each doubling gaining about 0.1
-for 5-6 times the fit time.
+comes from ``bench/bench_training.py``: fit time grows faster than N^2 while
+each doubling of the budget buys a small gain in held-out reconstruction, and
+400 keeps the whole development set well inside a 10-minute training run on
+two cores (figures: docs/performance.md).
 """
 
 from __future__ import annotations
@@ -38,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from motiond.errors import ConfigError, NotFittedError, SpecError
 from motiond.models.preprocess import Preprocessor
@@ -52,8 +45,7 @@ from motiond.trainer.segments import (
     select_segments,
     take_segments,
 )
-
-FloatArray = NDArray[np.float64]
+from motiond.types import FloatArray
 
 __all__ = [
     "DEFAULT_MAX_FRAMES",
@@ -74,7 +66,7 @@ _UNSENDABLE = ("callback",)
 
 @dataclass(frozen=True)
 class ClassFitSummary:
-    """What one class model was fitted on and how the fit went.
+    """What one class GPDM was fitted on and how the fit went.
 
     Attributes
     ----------
@@ -118,13 +110,13 @@ class ClassModels:
     Attributes
     ----------
     models : dict of str to GPDM
-        One fitted model per class label, in the order the classes were given.
+        One fitted class GPDM per class label, in the order the classes were given.
     segments : dict of str to tuple of Segment
         The training segments of each class, indices into its list of trials.
     summary : tuple of ClassFitSummary
         One row per class, in the same order.
     preprocessor : Preprocessor
-        The fitted spec all models' input poses came from.
+        The fitted spec all class GPDMs' input poses came from.
     seconds : float
         Wall time of the whole (parallel) fit.
     """
@@ -176,7 +168,7 @@ def _check_inputs(
     if not hasattr(preprocessor, "feature_names_"):
         raise NotFittedError(
             "the Preprocessor is not fitted; fit it on all training motions first "
-            "(every class model must share its input space)"
+            "(every class GPDM must share its input space)"
         )
     width = len(preprocessor.feature_names_)
     if not class_poses:
@@ -278,7 +270,7 @@ def fit_class_models(
         )
     # Longest fits first, so that the last worker to finish is not left with a big one.
     order = sorted(range(len(jobs)), key=lambda j: -sum(a.shape[0] for a in jobs[j].sequences))
-    logger.info("fitting %d class models (n_jobs=%s)", len(jobs), n_jobs)
+    logger.info("fitting %d class GPDMs (n_jobs=%s)", len(jobs), n_jobs)
     # One BLAS thread here too: a fit run in this process (n_jobs=1, or a single
     # class) then gives exactly what a worker gives.
     results = run_parallel(_fit_class, [jobs[j] for j in order], n_jobs=n_jobs, scheduler=scheduler)
@@ -312,7 +304,7 @@ def fit_class_models(
             seconds,
         )
     wall = time.perf_counter() - t0
-    logger.info("fitted %d class models in %.1f s wall", len(jobs), wall)
+    logger.info("fitted %d class GPDMs in %.1f s wall", len(jobs), wall)
     return ClassModels(models, chosen, tuple(rows), preprocessor, wall)
 
 

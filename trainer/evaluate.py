@@ -7,7 +7,15 @@ call, so the windowing, the batched projection, the invariants and the
 matching are exactly what ``motiond serve`` runs. Each file's stream is
 flushed at its end (the resampler's last frames).
 
-A window's true label is its file's. Files of classes the model does not
+This module is the trainer's one documented edge into the daemon: it imports
+:mod:`motiond.daemon.pipeline` (with the ``events`` and ``protocol`` types the
+pipeline takes and returns) because it scores the daemon's own socket-free
+:class:`~motiond.daemon.pipeline.Pipeline`, not a re-implementation of it,
+so an evaluation measures what production runs. Nothing else in
+``motiond.trainer`` imports the daemon (``tests/system/test_layering.py``
+checks it).
+
+A window's true label is its file's. Files of classes the recogniser does not
 know (``motiond train --exclude-class X``) are scored apart, as the rejection
 test: the fraction of their windows published as ``unknown``.
 

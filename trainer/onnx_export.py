@@ -1,9 +1,12 @@
-"""Export of the per-class GPDM projections as one ONNX graph (``projection.onnx``).
+"""Export of the GPDM projections into the L latent spaces as one ONNX graph (``projection.onnx``).
 
-The daemon projects every incoming feature frame into the latent space of
-every class. It runs that with onnxruntime, batching the frames of many
-streams into one call, so the graph takes ``(N, F)`` frames and returns the
-``(N, C, Q)`` latent points of all C classes at once.
+A bundle has L latent spaces, each with its own GPDM: one per class in
+``motiond`` mode (a *class GPDM*), one ``"shared"`` space in paper mode
+(:attr:`Recogniser.spaces <motiond.models.recogniser.Recogniser.spaces>`).
+The daemon projects every incoming feature frame into every space. It runs
+that with onnxruntime, batching the frames of many streams into one call, so
+the graph takes ``(N, F)`` frames and returns the ``(N, L, Q)`` latent points
+of all L spaces at once.
 
 What is inside the graph and what is not: the stateful preprocessing steps
 (root velocities, angle unwrapping, resampling) need each stream's history
@@ -11,42 +14,44 @@ and stay in numpy in the daemon, which feeds the graph what
 ``PreprocessStream(spec, rate, normalize=False)`` emits. The stateless last
 step, the fitted ``(x - mean_) / scale_`` of the
 :class:`~motiond.models.preprocess.Preprocessor`, is in the graph. Then, for
-each class, :meth:`GPDM.project <motiond.trainer.gpdm.GPDM.project>`:
-``x* = k(z - mean_c, centres_c) A_c`` with the pose kernel
-``k(a, b) = exp(-gamma_c / 2 |a - b|^2)`` (:func:`~motiond.trainer.gpdm.pose_kernel`,
+each space c, :meth:`GPDM.project <motiond.trainer.gpdm.GPDM.project>` of
+its GPDM: ``x* = k(z - mean_c, centres_c) A_c`` with the pose kernel
+``k(a, b) = exp(-gamma_c / 2 |a - b|^2)`` (:func:`~motiond.trainer.kernels.pose_kernel`,
 ``gamma_c = bc_inverse_width_``).
 
-Graph layout (all float32; M_c centres of class c):
+Graph layout (all float32; M_c centres in space c):
 
 * input ``features`` ``(N, F)``: unnormalised feature frames, columns in
   ``Preprocessor.feature_names_`` order;
 * ``z = (features - preprocess_mean) / preprocess_scale``;
-* ``z_aug = [z, |z|^2]``, ``(N, F + 1)``, shared by every class;
-* per class c, the kernel's exponent ``-gamma_c / 2 |z - c_j|^2`` against its
+* ``z_aug = [z, |z|^2]``, ``(N, F + 1)``, shared by every space;
+* per space c, the kernel's exponent ``-gamma_c / 2 |z - c_j|^2`` against its
   ``M_c`` centres by one Gemm: ``z_aug B_c + b_c`` with
   ``B_c = [gamma_c C_c^T; -gamma_c / 2]`` and ``b_c = -gamma_c / 2 |C_c|^2``,
   then clipped at 0 (a squared distance clipped at 0, as
-  :func:`~motiond.trainer.kernels.sq_dists` does). The class's mean is folded
+  :func:`~motiond.trainer.kernels.sq_dists` does). The GPDM's mean is folded
   into its centres (``|z - m_c - C_j| = |z - (m_c + C_j)|``, added in float64
   before the one rounding to float32);
-* ``kernel_c = exp(exponent_c)``, ``(N, M_c)``, times the class's A ``(M_c, Q)``;
-  the C ``(N, Q)`` results are concatenated and reshaped to ``(N, C, Q)``.
-  One Gemm per class rather than one over all centres split afterwards: the
-  split copied the whole ``(N, M)`` kernel, and each class's block stays in
-  cache between its Exp and its MatMul (1.4-1.6x faster for batches of
-  hundreds of frames, the same for a few);
-* output ``latents`` ``(N, C, Q)``: ``latents[:, c]`` is class
+* ``kernel_c = exp(exponent_c)``, ``(N, M_c)``, times the space's A ``(M_c, Q)``;
+  the L ``(N, Q)`` results are concatenated and reshaped to ``(N, L, Q)``.
+  One Gemm per space rather than one over all centres split afterwards: the
+  split copied the whole ``(N, M)`` kernel, and each space's block stays in
+  cache between its Exp and its MatMul (faster for batches of hundreds of
+  frames, the same for a few; figures: docs/performance.md);
+* output ``latents`` ``(N, L, Q)``: ``latents[:, c]`` is space
   ``class_order[c]``.
 
-One output rather than one per class: the daemon then reads one contiguous
-array per batch and indexes classes by position, and the class order lives
-in the metadata beside it.
+One output rather than one per space: the daemon then reads one contiguous
+array per batch and indexes spaces by position, and their order lives in
+the metadata beside it (under the key ``class_order``, a name the bundle
+format keeps).
 
 ``metadata_props`` (strings): ``motiond.format`` (``"motiond-projection"``),
 ``motiond.format_version`` (:data:`FORMAT_VERSION`), ``motiond.class_order``
-(JSON list of the C labels), ``motiond.feature_names`` (JSON list of the F
-names), ``motiond.latent_dims`` (Q), ``motiond.centres`` (JSON list of M_c per
-class), ``motiond.input`` (what the input is).
+(JSON list of the L space names: the class labels, or ``["shared"]``),
+``motiond.feature_names`` (JSON list of the F names), ``motiond.latent_dims``
+(Q), ``motiond.centres`` (JSON list of M_c per space), ``motiond.input``
+(what the input is).
 """
 
 from __future__ import annotations
@@ -57,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from onnx import TensorProto, helper, numpy_helper
 
 from motiond.errors import NotFittedError, SpecError
@@ -70,8 +75,7 @@ from motiond.models.projection import (
     OUTPUT_NAME,
 )
 from motiond.trainer.gpdm import GPDM
-
-FloatArray = NDArray[np.float64]
+from motiond.types import FloatArray
 
 __all__ = [
     "DEFAULT_OPSET",
@@ -94,26 +98,28 @@ def _i64(name: str, value: ArrayLike) -> TensorProto:
 
 
 def _check_inputs(preprocessor: Preprocessor, models: Mapping[str, GPDM]) -> tuple[int, int]:
-    """Check that the spec and models fit together; return (F, Q)."""
+    """Check that the spec and the GPDMs fit together; return (F, Q)."""
     if not hasattr(preprocessor, "mean_"):
         raise NotFittedError("the Preprocessor is not fitted; fit it before exporting")
     if not models:
-        raise SpecError("no class models to export; pass a mapping of at least one label to GPDM")
+        raise SpecError(
+            "no GPDMs to export; pass a mapping of at least one space name to its fitted GPDM"
+        )
     f = len(preprocessor.feature_names_)
     qs = set()
     for label, m in models.items():
         if not hasattr(m, "bc_weights_"):
-            raise NotFittedError(f"the GPDM of class {label!r} is not fitted")
+            raise NotFittedError(f"the GPDM of space {label!r} is not fitted")
         if m.mean_.shape[0] != f:
             raise SpecError(
-                f"the GPDM of class {label!r} takes {m.mean_.shape[0]} features but the "
-                f"Preprocessor emits {f}; export models fitted on this Preprocessor's output"
+                f"the GPDM of space {label!r} takes {m.mean_.shape[0]} features but the "
+                f"Preprocessor emits {f}; export GPDMs fitted on this Preprocessor's output"
             )
         qs.add(int(m.bc_weights_.shape[1]))
     if len(qs) != 1:
         raise SpecError(
-            f"the class models have latent dimensions {sorted(qs)}; one (N, C, Q) output "
-            "needs the same Q for every class"
+            f"the GPDMs have latent dimensions {sorted(qs)}; one (N, L, Q) output "
+            "needs the same Q in every space"
         )
     return f, qs.pop()
 
@@ -124,16 +130,17 @@ def build_projection_graph(
     *,
     opset: int = DEFAULT_OPSET,
 ) -> onnx.ModelProto:
-    """The ONNX model ``(N, F) unnormalised features -> (N, C, Q) latents`` of all classes.
+    """The ONNX model ``(N, F) unnormalised features -> (N, L, Q) latents`` of all L spaces.
 
     Parameters
     ----------
     preprocessor : Preprocessor
-        The fitted spec the models' training poses came from; its
+        The fitted spec the GPDMs' training poses came from; its
         ``mean_`` and ``scale_`` are applied in the graph.
-    models : mapping of C labels to fitted GPDM
-        Every class's model, in the output's class order; all take F
-        features and have the same Q.
+    models : mapping of L space names to fitted GPDM
+        The GPDM of every space (a class GPDM per class, or the one shared
+        GPDM), in the output's order; all take F features and have the
+        same Q.
     opset : int
         ONNX opset (default :data:`DEFAULT_OPSET`; >= 13 needed).
 
@@ -146,16 +153,16 @@ def build_projection_graph(
     Raises
     ------
     SpecError
-        Models that do not take the Preprocessor's F features, differing Q,
-        no models, or an opset below 13.
+        GPDMs that do not take the Preprocessor's F features, differing Q,
+        no GPDMs, or an opset below 13.
     NotFittedError
-        An unfitted Preprocessor or model.
+        An unfitted Preprocessor or GPDM.
     """
     if opset < 13:
         raise SpecError(f"opset {opset} is too old; the graph needs opset 13 or later")
     f, q = _check_inputs(preprocessor, models)
     labels = list(models)
-    # Each class's mean folded into its centres, in float64 before the one rounding to float32.
+    # Each GPDM's mean folded into its centres, in float64 before the one rounding to float32.
     centres = [m.bc_centres_ + m.mean_ for m in models.values()]
     sizes = [c.shape[0] for c in centres]
     initializers = [
@@ -218,7 +225,10 @@ def build_projection_graph(
         # The lowest IR version that carries this opset, so older runtimes load it too.
         ir_version=helper.find_min_ir_version_for([opset_id]),
         producer_name="motiond",
-        doc_string="Per-class GPDM back-constraint projections; see motiond.trainer.onnx_export",
+        doc_string=(
+            "GPDM back-constraint projections into the latent spaces; "
+            "see motiond.trainer.onnx_export"
+        ),
     )
     meta = {
         "format": FORMAT_NAME,
@@ -237,19 +247,19 @@ def build_projection_graph(
 def project_reference(
     preprocessor: Preprocessor, models: Mapping[str, GPDM], features: ArrayLike
 ) -> FloatArray:
-    """What the graph computes, through the models' own numpy code (float64).
+    """What the graph computes, through the GPDMs' own numpy code (float64).
 
     Parameters
     ----------
     preprocessor : Preprocessor
-    models : mapping of C labels to fitted GPDM
+    models : mapping of L space names to fitted GPDM
     features : (N, F) float array
         Unnormalised features, as the graph's input.
 
     Returns
     -------
-    (N, C, Q) float array
-        ``[:, c]`` is ``models[label_c].project((features - mean_) / scale_)``.
+    (N, L, Q) float array
+        ``[:, c]`` is ``models[space_c].project((features - mean_) / scale_)``.
     """
     _check_inputs(preprocessor, models)
     x = np.asarray(features, dtype=np.float64)
@@ -258,7 +268,7 @@ def project_reference(
 
 
 def save_projection(path: str | Path, model: onnx.ModelProto) -> Path:
-    """Write ``model`` to ``path`` (e.g. ``bundle/projection.onnx``); return the path."""
+    """Write the ONNX ``model`` to ``path`` (e.g. ``bundle/projection.onnx``); return the path."""
     p = Path(path)
     onnx.save_model(model, str(p))
     return p
