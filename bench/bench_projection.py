@@ -67,14 +67,13 @@ from motiond.io.labels import read_index
 from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
 from motiond.models.preprocess import Preprocessor
-from motiond.trainer.gpdm import (
-    GPDM,
-    REFINE_STEPS,
+from motiond.trainer.gpdm import GPDM, REFINE_STEPS
+from motiond.trainer.kernels import (
     kernel_regression_weights,
     median_inverse_width,
     pose_kernel,
+    sq_dists,
 )
-from motiond.trainer.kernels import sq_dists
 
 # One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
 # the libraries loaded so far, so this follows the imports.

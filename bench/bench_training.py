@@ -60,14 +60,8 @@ from motiond.trainer.classfit import (
     fit_class_models,
     format_summary,
 )
-from motiond.trainer.gpdm import (
-    ALPHA_INIT,
-    BETA_INIT,
-    GPDM,
-    GPDMProblem,
-    neg_log_posterior,
-    pack_params,
-)
+from motiond.trainer.gpdm import ALPHA_INIT, BETA_INIT, GPDM
+from motiond.trainer.gpdm_objective import GPDMProblem, neg_log_posterior, pack_params
 from motiond.trainer.segments import Segment, held_out_masks
 
 # One BLAS/OpenMP thread in this process (the fit workers limit their own, see
