@@ -12,10 +12,8 @@ Preprocessor is fitted on CMU 16_15 so the graph has the real F = 50 input.
 The numpy path is :func:`~motiond.trainer.onnx_export.project_reference` (the
 models' own ``project``).
 
-Measured here with the per-class graph (9 x 400): about 35 / 5.6 / 5.6 us per
-frame in onnxruntime against 210 / 24 / 18 in numpy for batches of 1 / 40 /
-400; 9 x 200 (the training default): 40 / 3.2 / 2.6 against 167 / 14 / 9.1;
-1 x 900: 12 / 1.5 / 1.5 against 38 / 5.5 / 5.2.
+The latest figures, with the date measured, are in docs/performance.md
+("ONNX projection").
 
 Run from the repository root (about 6 s)::
 

@@ -120,16 +120,16 @@ SUM_NAMES: Final = ("M000", "M100", "M010", "M001", "M200", "M020", "M002", "M11
 _WW_WEIGHT: Final = {"exact": 1.0 / 12.0, "midpoint": 0.0, "trapezoid": 0.25}
 
 # Batch work is cut into blocks of about this many points so that the dozens
-# of temporaries per block stay in cache (measured: ~1.5x faster than one pass).
+# of temporaries per block stay in cache (faster than one pass: docs/decisions.md).
 _BLOCK_POINTS: Final = 1 << 13
 # Sliding windows: windows are grouped in blocks of about this many window
 # lengths, each block with its own prefix sums about its own mean point. The
 # absolute error of a window's sums is ~1e-16 times its block's moments, so
 # blocks must stay close to the window's size (a global prefix sum over a long
-# or drifting curve would lose digits with its length). Measured on a 100k-point
-# random walk: span 4 W keeps the error relative to direct sums below ~1e-12
-# for W >= 5 (1e-10 at W = 2) at the speed of longer blocks; a fixed 256-point
-# span reaches 5e-7 at W = 2. Each block recomputes W - 1 overlapping segments.
+# or drifting curve would lose digits with its length). A span of a few window
+# lengths keeps the error relative to direct sums small at the speed of longer
+# blocks, where a fixed span loses digits for short windows (figures:
+# docs/decisions.md). Each block recomputes W - 1 overlapping segments.
 _SLIDE_SPAN_FACTOR: Final = 4
 
 # Why a window needs two points (the message of a bad window argument).
@@ -292,7 +292,8 @@ def _batch_sums(flat: FloatArray, rule: str, origin: FloatArray | None) -> Float
             b = block.shape[0]
             m = b * t
             # Coordinate-major, all curves of the block end to end: every operation
-            # is then one long contiguous loop (1.6x faster than (b, T-1) slices).
+            # is then one long contiguous loop (faster than (b, T-1) slices:
+            # docs/decisions.md).
             q = np.empty((3, b, t))
             q[...] = block.transpose(2, 0, 1)
             ref = q.mean(axis=2) if origin is None else origin[i : i + b].T

@@ -196,9 +196,9 @@ class PrototypeMatcher:
         if (counts == 0).any():
             raise SpecError("every class needs at least one prototype")
         self._starts = np.r_[0, np.cumsum(counts)[:-1]]
-        # Matching runs in float32: twice the speed of float64 for the one
-        # (n, G) x (G, P) product that dominates it; the squared distances keep
-        # ~7 digits, far more than separates classes.
+        # Matching runs in float32: faster than float64 for the one
+        # (n, G) x (G, P) product that dominates it (docs/decisions.md); the
+        # squared distances keep ~7 digits, far more than separates classes.
         self._proto32 = np.ascontiguousarray(self.prototypes_.T, dtype=np.float32)
         self._sq32 = np.einsum("pg,pg->p", self.prototypes_, self.prototypes_).astype(np.float32)
 

@@ -5,7 +5,8 @@
 stream would compute, but one ``update`` call takes a batch of frames from
 many streams and runs each step as a few numpy operations over the whole
 batch. The daemon receives mostly one frame per message from ~1000 streams, so
-per-stream Python calls (~200 us each) are what this avoids.
+per-stream Python calls, far dearer than a vectorised step (docs/performance.md,
+"Many-stream preprocessing"), are what this avoids.
 
 State lives in struct-of-arrays indexed by slot:
 
@@ -34,8 +35,8 @@ rotation goes through :func:`~motiond.models.rotation.euler_to_matrix` and
 the outputs equal a ``PreprocessStream`` fed the same per-slot chunks bit for
 bit. The default ``exact=False`` uses closed-form numpy for the rotation
 (:func:`~motiond.models.rotation.heading_and_tilt`; scipy's ``Rotation``
-costs ~1.4 us per frame, most of the budget); heading and tilts then differ
-by ~1e-13 deg, and the features by ~1e-12 relative.
+per frame would take most of the daemon's per-frame budget: docs/decisions.md);
+heading and tilts then differ by ~1e-13 deg, and the features by ~1e-12 relative.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ class MultiStreamPreprocessor:
         ``normalize``.
     exact : bool
         Compute the root rotation with scipy, as ``PreprocessStream`` does
-        (bit-equal outputs, ~1.4 us more per frame); by default closed-form
+        (bit-equal outputs, slower: docs/decisions.md); by default closed-form
         numpy (equal to ~1e-12 relative).
 
     Notes

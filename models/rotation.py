@@ -147,8 +147,8 @@ def _elementary(axis: int, cos: FloatArray, sin: FloatArray) -> _Matrix:
 def _product(a: _Matrix, b: _Matrix, entries: list[tuple[int, int]]) -> _Matrix:
     """Entries ``(row, col)`` of ``a @ b``, skipping the products by known 0 and 1.
 
-    A (N, 3, 3) ``matmul`` of stacked 3x3 matrices costs ~100 us for 1000 frames;
-    the few products that are not by 0 or 1 cost a tenth of that.
+    The few products that are not by 0 or 1 cost far less than a (N, 3, 3)
+    ``matmul`` of stacked 3x3 matrices (figures: docs/decisions.md).
     """
     out: _Matrix = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     for r, c in entries:
