@@ -26,6 +26,19 @@ def cmu_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def cmu_more_dir() -> Path:
+    """The second shared folder, 13 other subjects (``$MOTIOND_DATA/cmu-more``)."""
+    root = data_root() / "cmu-more"
+    if not (root / "INDEX.tsv").is_file():
+        pytest.fail(
+            f"CMU data not found at {root}: set {DATA_ENV} to the folder that holds "
+            "cmu-more/INDEX.tsv",
+            pytrace=False,
+        )
+    return root
+
+
+@pytest.fixture(scope="session")
 def cmu_index(cmu_dir: Path) -> list[IndexRow]:
     """Rows of ``INDEX.tsv`` (skeleton rows included)."""
     return read_index(cmu_dir / "INDEX.tsv")

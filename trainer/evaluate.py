@@ -39,7 +39,6 @@ from motiond.daemon.events import Prediction
 from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import FrameBlock
 from motiond.errors import MotiondError, SpecError
-from motiond.io.loader import load_motion
 from motiond.models.matching import UNKNOWN
 from motiond.models.motion import Motion
 from motiond.models.recogniser import Recogniser
@@ -198,7 +197,7 @@ def evaluate(
     """
     cfg = settings or PipelineSettings(max_streams=max(len(items), 1))
     pipe = Pipeline(model, cfg)
-    loaded = {it.path: (motions or {}).get(it.path) or load_motion(it.path) for it in items}
+    loaded = {it.path: (motions or {}).get(it.path) or it.load() for it in items}
     for it in items:
         _check_scorable(model, it.path, loaded[it.path])
     names = [f"{i}:{it.path.name}" for i, it in enumerate(items)]

@@ -78,6 +78,24 @@ def _train_config(args: argparse.Namespace) -> Any:
     return TrainConfig(**{k: v for k, v in overrides.items() if v is not None})
 
 
+def _add_data_arguments(p: argparse.ArgumentParser) -> None:
+    """``--data``/``--labels`` of train and evaluate: one or several data folders."""
+    p.add_argument(
+        "--data",
+        action="append",
+        metavar="DIR",
+        help="folder of the motion files (repeatable, one per --labels); with --labels and "
+        "no --data, each table's paths are relative to its own folder",
+    )
+    p.add_argument(
+        "--labels",
+        action="append",
+        metavar="TSV",
+        help="labels table (columns file, label; subject, fps optional; paths relative to "
+        "its DIR; repeatable); default: one subfolder of each DIR per class",
+    )
+
+
 def _split_classes(text: str | None) -> list[str] | None:
     return [c.strip() for c in text.split(",") if c.strip()] if text else None
 
@@ -242,13 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fit the preprocessing, the GPDM latent spaces, the ONNX projection and the "
         "invariant prototypes on labelled motion files, and write a model bundle.",
     )
-    p.add_argument("--data", required=True, metavar="DIR", help="folder of the motion files")
-    p.add_argument(
-        "--labels",
-        metavar="TSV",
-        help="labels table (columns file, label; paths relative to DIR); "
-        "default: one subfolder of DIR per class",
-    )
+    _add_data_arguments(p)
     p.add_argument("--classes", metavar="A,B,...", help="train only these classes")
     p.add_argument(
         "--exclude-class",
@@ -314,8 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
         "accuracy, rejection and per-window cost.",
     )
     p.add_argument("--model", required=True, metavar="BUNDLE", help="bundle directory")
-    p.add_argument("--data", required=True, metavar="DIR", help="folder of the motion files")
-    p.add_argument("--labels", metavar="TSV", help="labels table (default: a folder per class)")
+    _add_data_arguments(p)
     p.add_argument("--classes", metavar="A,B,...", help="evaluate only files of these classes")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", metavar="DIR", help="write confusion.png here")

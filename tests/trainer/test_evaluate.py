@@ -93,3 +93,15 @@ def test_train_inspect_evaluate_commands(
     # A second train into the same folder needs --overwrite.
     assert main(args) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_a_file_is_streamed_at_its_tables_rate(
+    tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]
+) -> None:
+    # The same frames declared at half the rate last twice as long: twice the windows.
+    model = load_recogniser(tiny_bundle)
+    path, label = tiny_held_out[0]
+    own = evaluate(model, [LabelledFile(path, label, "s")])
+    half = evaluate(model, [LabelledFile(path, label, "s", frame_rate=60.0)])
+    assert own.frames == half.frames
+    assert 1.9 * own.windows <= half.windows <= 2.1 * own.windows + 1
