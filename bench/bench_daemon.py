@@ -500,7 +500,8 @@ def daemon_max(daemons: list[Daemon], sender: Sender, n_streams: int, n: int, k:
 
 def train_quick(out: Path) -> Path:
     from motiond.data import data_root
-    from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
+    from motiond.trainer.labelled import find_labelled
+    from motiond.trainer.train import TrainConfig, train_bundle
 
     cmu = data_root() / "cmu"
     items = find_labelled(cmu, cmu / "INDEX.tsv")

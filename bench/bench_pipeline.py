@@ -43,7 +43,8 @@ from motiond.io.loader import load_motion
 from motiond.models.multistream import MultiStreamPreprocessor
 from motiond.models.recogniser import Recogniser, load_recogniser
 from motiond.models.recognition import WindowAccumulator, window_descriptors
-from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
+from motiond.trainer.labelled import find_labelled
+from motiond.trainer.train import TrainConfig, train_bundle
 
 # One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
 # the libraries loaded so far, so this follows the imports.

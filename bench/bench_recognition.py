@@ -45,8 +45,9 @@ from motiond.io.labels import read_index
 from motiond.io.loader import load_motion
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.folds import subject_folds
+from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.scores import classification_report, file_accuracy
-from motiond.trainer.train import LabelledFile, TrainConfig, find_labelled, train
+from motiond.trainer.train import TrainConfig, train
 
 # One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
 # the libraries loaded so far, so this follows the imports.

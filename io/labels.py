@@ -16,7 +16,10 @@ from pathlib import Path
 
 from motiond.errors import ConfigError
 
-__all__ = ["IndexRow", "read_index"]
+__all__ = ["SKELETON_LABEL", "IndexRow", "read_index"]
+
+#: The label of rows that name an ASF skeleton rather than a motion.
+SKELETON_LABEL = "skeleton"
 
 
 @dataclass(frozen=True)

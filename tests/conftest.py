@@ -55,7 +55,8 @@ def tiny_bundle(cmu_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     Its last trial of each class is held back (``tiny_held_out``) for tests that
     need unseen frames.
     """
-    from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
+    from motiond.trainer.labelled import find_labelled
+    from motiond.trainer.train import TrainConfig, train_bundle
 
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=TINY_CLASSES)
     held = {it.label: it for it in items}  # the last file of each class
@@ -68,7 +69,7 @@ def tiny_bundle(cmu_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
 @pytest.fixture(scope="session")
 def tiny_held_out(cmu_dir: Path) -> list[tuple[Path, str]]:
     """(file, label) of the trials ``tiny_bundle`` did not train on, one per class."""
-    from motiond.trainer.train import find_labelled
+    from motiond.trainer.labelled import find_labelled
 
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=TINY_CLASSES)
     held = {it.label: it for it in items}

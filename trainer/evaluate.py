@@ -42,8 +42,8 @@ from motiond.errors import MotiondError, SpecError
 from motiond.models.matching import UNKNOWN
 from motiond.models.motion import Motion
 from motiond.models.recogniser import Recogniser
+from motiond.trainer.labelled import LabelledFile
 from motiond.trainer.scores import Report, classification_report, file_accuracy, majority_vote
-from motiond.trainer.train import LabelledFile
 
 __all__ = ["EVALUATION_FORMAT", "EVALUATION_VERSION", "Evaluation", "evaluate"]
 

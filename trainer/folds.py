@@ -48,12 +48,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from motiond.errors import ConfigError
-from motiond.io.labels import IndexRow
+from motiond.io.labels import SKELETON_LABEL, IndexRow
 
 __all__ = ["Fold", "FoldKind", "subject_folds"]
 
 #: Label of rows that name skeleton (ASF) files, never motions.
-SKELETON_LABEL = "skeleton"
 
 FoldKind = Literal["subject", "trial"]
 

@@ -101,7 +101,8 @@ def _split_classes(text: str | None) -> list[str] | None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from motiond.trainer.train import find_labelled, format_manifest, train_bundle
+    from motiond.trainer.labelled import find_labelled
+    from motiond.trainer.train import format_manifest, train_bundle
 
     cfg = _train_config(args)
     items = find_labelled(
@@ -138,7 +139,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from motiond.daemon.pipeline import PipelineSettings
     from motiond.models.recogniser import load_recogniser
     from motiond.trainer.evaluate import evaluate
-    from motiond.trainer.train import find_labelled
+    from motiond.trainer.labelled import find_labelled
 
     model = load_recogniser(args.model)
     items = find_labelled(args.data, args.labels, classes=_split_classes(args.classes))

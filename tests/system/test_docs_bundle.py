@@ -9,7 +9,8 @@ import pytest
 
 from motiond.models.recogniser import load_recogniser
 from motiond.trainer.evaluate import evaluate
-from motiond.trainer.train import LabelledFile, TrainConfig
+from motiond.trainer.labelled import LabelledFile
+from motiond.trainer.train import TrainConfig
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 

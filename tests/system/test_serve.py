@@ -133,7 +133,8 @@ def test_sighup_reloads_under_traffic_and_systemd_hears_it(
     tmp_path: Path,
     context: zmq.Context[Any],
 ) -> None:
-    from motiond.trainer.train import TrainConfig, find_labelled, train_bundle
+    from motiond.trainer.labelled import find_labelled
+    from motiond.trainer.train import TrainConfig, train_bundle
 
     bundle = tmp_path / "bundle"
     shutil.copytree(tiny_bundle, bundle)

@@ -12,7 +12,7 @@ from motiond.errors import SpecError
 from motiond.io.loader import load_motion
 from motiond.models.recogniser import load_recogniser
 from motiond.trainer.evaluate import EVALUATION_FORMAT, evaluate
-from motiond.trainer.train import LabelledFile, find_labelled
+from motiond.trainer.labelled import LabelledFile, find_labelled
 
 pytestmark = pytest.mark.data
 
