@@ -29,14 +29,13 @@ import contextlib
 import statistics
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from reference_gpdm import reference_poses
 from threadpoolctl import threadpool_limits
 
 from motiond.data import data_root
-from motiond.errors import SpecError
 from motiond.io.loader import load_motion
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.gpdm_objective import (
@@ -62,54 +61,6 @@ MODES = {
 def _blas_one_thread() -> contextlib.AbstractContextManager[object]:
     limits: contextlib.AbstractContextManager[object] = threadpool_limits(limits=1, user_api="blas")
     return limits
-
-
-def reference_poses(frames: np.ndarray, channels: Sequence[str], step: int = 4) -> np.ndarray:
-    """Poses prepared the way the reference code's ``loadMocapData`` prepares CMU AMC data.
-
-    For the comparison with the reference only (the regression test in
-    tests/trainer/test_gpdm.py prepares its input the same way); production
-    uses :mod:`motiond.models.preprocess`:
-
-    1. drop the channels of rhand, rfingers, rthumb, lhand, lfingers,
-       lthumb, rtoes, ltoes (62 -> 50 values);
-    2. keep every ``step``-th frame, starting with the first;
-    3. replace root.tx, root.ty, root.tz by forward frame differences
-       ``p_{t+1} - p_t`` of the downsampled frames, the last row repeating
-       the one before (as the reference does);
-
-    angles stay in degrees. The mean is not subtracted (GPDM.fit does that).
-
-    Parameters
-    ----------
-    frames : (T, C) float array
-        CMU AMC frames (62 channels for the standard skeleton).
-    channels : sequence of C str
-        Their ``joint.axis`` names; must include root.tx, root.ty, root.tz.
-    step : int
-        Downsampling step (4: 120 -> 30 Hz).
-
-    Returns
-    -------
-    (ceil(T / step), C - dropped) float array
-        The kept channels in their original order.
-    """
-    excluded = ("rhand", "rfingers", "rthumb", "lhand", "lfingers", "lthumb", "rtoes", "ltoes")
-    f = np.asarray(frames, dtype=np.float64)
-    names = list(channels)
-    keep = [i for i, c in enumerate(names) if c.rpartition(".")[0] not in excluded]
-    kept = [names[i] for i in keep]
-    try:
-        root = [kept.index(c) for c in ("root.tx", "root.ty", "root.tz")]
-    except ValueError as exc:
-        raise SpecError("reference_poses needs root.tx, root.ty and root.tz channels") from exc
-    y = f[::step][:, keep].copy()
-    if y.shape[0] < 3:
-        raise SpecError(f"need at least 3 frames after downsampling, got {y.shape[0]}")
-    diff = np.diff(y[:, root], axis=0)
-    y[:-1, root] = diff
-    y[-1, root] = diff[-1]
-    return y
 
 
 def load_setting(path: Path) -> np.ndarray:

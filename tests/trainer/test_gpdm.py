@@ -3,65 +3,17 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
+from reference_gpdm import reference_poses
 
 from motiond.errors import NotFittedError, SpecError
 from motiond.trainer import gpdm, gpdm_objective
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.gpdm_objective import HYPER_MAX, HYPER_MIN, neg_log_posterior
 from motiond.trainer.kernels import pose_kernel
-
-
-def _reference_poses(frames: np.ndarray, channels: Sequence[str], step: int = 4) -> np.ndarray:
-    """Poses prepared the way the reference code's ``loadMocapData`` prepares CMU AMC data.
-
-    The input of the regression test against the reference (the same
-    preparation as ``bench/bench_gpdm.py``'s; production uses
-    :mod:`motiond.models.preprocess`):
-
-    1. drop the channels of rhand, rfingers, rthumb, lhand, lfingers,
-       lthumb, rtoes, ltoes (62 -> 50 values);
-    2. keep every ``step``-th frame, starting with the first;
-    3. replace root.tx, root.ty, root.tz by forward frame differences
-       ``p_{t+1} - p_t`` of the downsampled frames, the last row repeating
-       the one before (as the reference does);
-
-    angles stay in degrees. The mean is not subtracted (GPDM.fit does that).
-
-    Parameters
-    ----------
-    frames : (T, C) float array
-        CMU AMC frames (62 channels for the standard skeleton).
-    channels : sequence of C str
-        Their ``joint.axis`` names; must include root.tx, root.ty, root.tz.
-    step : int
-        Downsampling step (4: 120 -> 30 Hz).
-
-    Returns
-    -------
-    (ceil(T / step), C - dropped) float array
-        The kept channels in their original order.
-    """
-    excluded = ("rhand", "rfingers", "rthumb", "lhand", "lfingers", "lthumb", "rtoes", "ltoes")
-    f = np.asarray(frames, dtype=np.float64)
-    names = list(channels)
-    keep = [i for i, c in enumerate(names) if c.rpartition(".")[0] not in excluded]
-    kept = [names[i] for i in keep]
-    try:
-        root = [kept.index(c) for c in ("root.tx", "root.ty", "root.tz")]
-    except ValueError as exc:
-        raise SpecError("_reference_poses needs root.tx, root.ty and root.tz channels") from exc
-    y = f[::step][:, keep].copy()
-    if y.shape[0] < 3:
-        raise SpecError(f"need at least 3 frames after downsampling, got {y.shape[0]}")
-    diff = np.diff(y[:, root], axis=0)
-    y[:-1, root] = diff
-    y[-1, root] = diff[-1]
-    return y
 
 
 def _smooth_motion(n: int = 40, d: int = 6, seed: int = 0, phase: float = 0.0) -> np.ndarray:
@@ -260,7 +212,7 @@ def test_reference_poses_follow_the_reference_data_handling() -> None:
     channels = ["root.tx", "root.ty", "root.tz", "root.rx", "lhand.rx", "lfemur.rx", "rtoes.rx"]
     t = np.arange(13, dtype=float)
     frames = np.column_stack([t**2, 2 * t, -t, np.sin(t), t, 3 * t, t])
-    y = _reference_poses(frames, channels, step=4)
+    y = reference_poses(frames, channels, step=4)
     kept = frames[::4][:, [0, 1, 2, 3, 5]]
     assert y.shape == (4, 5)
     assert np.array_equal(y[:, 3:], kept[:, 3:])
@@ -277,7 +229,7 @@ def test_cmu_35_01_reference_setting(cmu_dir: Path) -> None:
     from motiond.io.loader import load_motion
 
     motion = load_motion(cmu_dir / "35" / "35_01.amc")
-    y = _reference_poses(motion.frames, motion.channels, step=4)
+    y = reference_poses(motion.frames, motion.channels, step=4)
     assert y.shape == (90, 50)
     # The reference fits X freely (no back-constraint).
     model = GPDM(
