@@ -1,7 +1,8 @@
 #!/bin/sh
-# `make demo`: train (or reuse) a bundle on the shared CMU sample with six
-# trials held back, start `motiond serve`, replay the held-back trials as six
-# live streams in real time, and print the predictions as they arrive.
+# `make demo`: train (or reuse) a bundle on both shared CMU folders (cmu/ and
+# cmu-more/) with six trials of cmu/ held back, start `motiond serve`, replay
+# the held-back trials as six live streams in real time, and print the
+# predictions as they arrive.
 #
 # Usage: deploy/demo.sh BIN_DIR DATA_DIR WORK_DIR
 set -eu
@@ -9,23 +10,28 @@ BIN=$1
 DATA=$2
 WORK=$3
 CMU="$DATA/cmu"
-if [ ! -f "$CMU/INDEX.tsv" ]; then
-  echo "demo: no CMU sample at $CMU (INDEX.tsv missing); put it at ../shared/data/cmu" >&2
-  echo "      or point MOTIOND_DATA at the folder that holds cmu/: make demo MOTIOND_DATA=DIR" >&2
-  exit 2
-fi
+MORE="$DATA/cmu-more"
+for d in "$CMU" "$MORE"; do
+  if [ ! -f "$d/INDEX.tsv" ]; then
+    echo "demo: no CMU data at $d (INDEX.tsv missing); put cmu/ and cmu-more/ in ../shared/data" >&2
+    echo "      or point MOTIOND_DATA at the folder that holds them: make demo MOTIOND_DATA=DIR" >&2
+    exit 2
+  fi
+done
 HELD="05/05_01.amc 127/127_06.amc 16/16_07.amc 64/64_07.amc 135/135_09.amc 14/14_32.amc"
 mkdir -p "$WORK"
 
-# The training table: INDEX.tsv without the held-back trials and without box.
+# The training tables: both INDEX.tsv without the held-back trials and without box.
 held_re=$(echo "$HELD" | sed 's/ /|/g')
 awk -F'\t' -v held="^($held_re)\$" 'NR == 1 || ($1 !~ held && $3 != "box")' \
   "$CMU/INDEX.tsv" > "$WORK/train.tsv"
+awk -F'\t' 'NR == 1 || $3 != "box"' "$MORE/INDEX.tsv" > "$WORK/train-more.tsv"
 
 if [ ! -f "$WORK/bundle/manifest.json" ]; then
-  trials=$(awk -F'\t' 'NR > 1 && $3 != "skeleton"' "$WORK/train.tsv" | wc -l)
-  echo "== training on $trials trials of INDEX.tsv (2-5 minutes on 2 cores)"
-  "$BIN/motiond" train --data "$CMU" --labels "$WORK/train.tsv" --out "$WORK/bundle" \
+  trials=$(awk -F'\t' 'NR > 1 && $3 != "skeleton"' "$WORK/train.tsv" "$WORK/train-more.tsv" | wc -l)
+  echo "== training on $trials trials of cmu/ and cmu-more/ (2-5 minutes on 2 cores)"
+  "$BIN/motiond" train --data "$CMU" --labels "$WORK/train.tsv" \
+    --data "$MORE" --labels "$WORK/train-more.tsv" --out "$WORK/bundle" \
     --jobs 2 --name cmu-demo --overwrite
 else
   echo "== reusing $WORK/bundle (delete it to retrain)"
