@@ -25,6 +25,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py                    # both modes, ~20 min
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100
     .venv/bin/python bench/bench_recognition.py --no-rejection     # accuracy without 'unknown'
+    .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +42,7 @@ from threadpoolctl import threadpool_limits
 
 from motiond.daemon.pipeline import PipelineSettings
 from motiond.data import data_root
-from motiond.io.labels import read_index
-from motiond.io.loader import load_motion
+from motiond.io.labels import IndexRow, read_index
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.folds import subject_folds
 from motiond.trainer.labelled import LabelledFile, find_labelled
@@ -88,6 +88,12 @@ def summary(p: Pooled) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=None, help="folder holding cmu/")
+    parser.add_argument(
+        "--folders",
+        default="cmu",
+        help="comma-separated data folders under --data whose trials are pooled into the "
+        "subject folds (default cmu; cmu,cmu-more: both)",
+    )
     parser.add_argument("--modes", default="motiond,paper", help="comma-separated modes")
     parser.add_argument("--rounds", type=int, default=30, help="GPDM rounds per fit")
     parser.add_argument("--max-frames", type=int, default=400, help="GPDM frame budget")
@@ -116,14 +122,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     modes = list(variants)
 
     t_start = time.perf_counter()
-    cmu = (args.data or data_root()) / "cmu"
-    index = cmu / "INDEX.tsv"
-    rows = read_index(index)
+    root = args.data or data_root()
+    # Files are keyed "folder/path" so that the folds of several folders never mix two files.
+    rows: list[IndexRow] = []
+    items: dict[str, LabelledFile] = {}
+    for name in (f.strip() for f in args.folders.split(",") if f.strip()):
+        folder = root / name
+        index = folder / "INDEX.tsv"
+        rows += [replace(r, file=f"{name}/{r.file}") for r in read_index(index)]
+        present = {r.label for r in read_index(index)}
+        for it in find_labelled(folder, index, classes=[c for c in CLASSES if c in present]):
+            items[f"{name}/{it.path.relative_to(folder)}"] = it
     folds = subject_folds(rows, classes=CLASSES)
     if args.folds:
         folds = folds[: args.folds]
-    items = {str(it.path.relative_to(cmu)): it for it in find_labelled(cmu, index, classes=CLASSES)}
-    motions = {it.path: load_motion(it.path) for it in items.values()}
+    motions = {it.path: it.load() for it in items.values()}
     print(
         f"{len(items)} trials, {len(folds)} folds; modes {modes}; GPDM {args.rounds} rounds, "
         f"{args.max_frames} frames; rejection {'off' if args.no_rejection else 'on'}",
