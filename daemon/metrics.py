@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Final
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 
-from motiond.daemon.protocol import PUBLISH_KINDS, REJECT_REASONS
+from motiond.daemon.protocol import PUBLISH_KINDS, REJECT_REASONS, RESTART_REASONS
 
 if TYPE_CHECKING:
     from motiond.daemon.pipeline import BatchStats
@@ -129,6 +129,13 @@ class DaemonMetrics:
             "restarts the stream's windows.",
             registry=registry,
         )
+        self.stream_restarts = Counter(
+            "motiond_stream_restarts_total",
+            "Streams started over because their producer began a new run, by reason "
+            "(epoch: a new epoch; declared_seq0: a new seq 0 declaring channels or rate).",
+            ["reason"],
+            registry=registry,
+        )
         self.internal_errors = Counter(
             "motiond_internal_errors_total",
             "Unexpected exceptions caught by the server loop (a bug: see the logs), by stage.",
@@ -181,6 +188,8 @@ class DaemonMetrics:
             self.frames_rejected.labels(reason)
         for reason in EVICTION_REASONS:
             self.stream_evictions.labels(reason)
+        for reason in RESTART_REASONS:
+            self.stream_restarts.labels(reason)
         for result in RELOAD_RESULTS:
             self.reloads.labels(result)
         for stage in INTERNAL_ERROR_STAGES:
@@ -235,6 +244,12 @@ class DaemonMetrics:
         """Count sequence gaps (streams whose windows restarted because messages were missing)."""
         self.stream_gaps.inc(count)
 
+    def restarted(self, reason: str, count: int = 1) -> None:
+        """Count streams started over because their producer began a new run (``reason``)."""
+        self.stream_restarts.labels(self._check(reason, RESTART_REASONS, "restart reason")).inc(
+            count
+        )
+
     def internal_error(self, stage: str) -> None:
         """Count an unexpected exception caught while handling a ``message`` or a ``batch``."""
         self.internal_errors.labels(self._check(stage, INTERNAL_ERROR_STAGES, "stage")).inc()
@@ -253,7 +268,7 @@ class DaemonMetrics:
     def pipeline_batch(self, stats: BatchStats) -> None:
         """Count what one :meth:`Pipeline.process` call did, from its ``stats``.
 
-        Its rejections, refused streams, gaps, windows classified, published
+        Its rejections, refused streams, gaps, restarts, windows classified, published
         labels and onnxruntime calls (duration and frames of each).
         """
         for reason, count in stats.rejected.items():
@@ -262,6 +277,8 @@ class DaemonMetrics:
             self.refused_stream(stats.refused_streams)
         if stats.gaps:
             self.gaps(stats.gaps)
+        for reason, count in stats.restarts.items():
+            self.restarted(reason, count)
         if stats.windows:
             self.classified(stats.windows)
         for label, count in stats.labels.items():

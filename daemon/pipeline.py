@@ -6,8 +6,9 @@ and runs the stages over all their streams at once:
 1. **admit**: per block, the stream's state (a slot) is found or created
    (refused beyond ``max_streams``); sequence numbers are checked
    (duplicates and older messages are dropped, a gap resets the stream's
-   windows); declared channels are mapped onto the model's order and a
-   declared rate opens a resampler.
+   windows; a producer's new run, a new ``epoch`` or a declaring ``seq`` 0,
+   starts the stream over); declared channels are mapped onto the model's
+   order and a declared rate opens a resampler.
 2. **preprocess**: all frames of all streams go through one
    :class:`~motiond.models.multistream.MultiStreamPreprocessor` call.
 3. **project**: the completed feature frames of all streams are projected in
@@ -28,6 +29,7 @@ blocks, and builds it with :func:`motiond.daemon.build.build_pipeline`.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
@@ -42,6 +44,8 @@ from motiond.daemon.protocol import (
     CHANNELS_MISMATCH,
     OUT_OF_ORDER,
     RATE_UNSUPPORTED,
+    RESTART_DECLARED_SEQ0,
+    RESTART_EPOCH,
     TOO_MANY_STREAMS,
     WRONG_SHARD,
     WRONG_SIZE,
@@ -145,6 +149,9 @@ class BatchStats:
     labels : Counter of published label -> count
     gaps : int
         Streams whose windows were reset by a sequence gap.
+    restarts : Counter of reason -> count
+        Streams started over because their producer began a new run, by
+        reason (one of :data:`~motiond.daemon.protocol.RESTART_REASONS`).
     inference_seconds : list of float
         Wall time of each onnxruntime call.
     inference_frames : list of int
@@ -161,6 +168,7 @@ class BatchStats:
     windows: int = 0
     labels: Counter[str] = field(default_factory=Counter)
     gaps: int = 0
+    restarts: Counter[str] = field(default_factory=Counter)
     inference_seconds: list[float] = field(default_factory=list)
     inference_frames: list[int] = field(default_factory=list)
     new_streams: int = 0
@@ -176,10 +184,38 @@ class _Stream:
     columns: IntArray | None  # declared channel order -> model order; None: model order
     width: int
     t0: float  # producer time of the stream's (or the last reset's) first frame
+    epoch: str | int | None = None  # the producer's run, as its messages name it
+    # The message with seq 0 that began the run, if it declared: a copy of it is a
+    # duplicate, not a new run (_new_run).
+    first: _First | None = None
     out_seq: int = 0
     last_seen: float = 0.0
     recent: deque[str] = field(default_factory=deque)
     published: str | None = None
+
+
+@dataclass(frozen=True)
+class _First:
+    """What identifies a run's declaring first message: its ``t``, declaration and frames.
+
+    The frames by shape and digest: a stream keeps this for as long as it is
+    held, and a message may be megabytes.
+    """
+
+    time: float
+    channels: tuple[str, ...] | None
+    rate: float | None
+    shape: tuple[int, ...]
+    digest: bytes
+
+    @classmethod
+    def of(cls, block: FrameBlock) -> _First | None:
+        """The block's identity if it may begin a run by itself (seq 0, declaring), else None."""
+        if block.seq != 0 or (block.channels is None and block.rate is None):
+            return None
+        data = np.ascontiguousarray(block.frames).data
+        digest = hashlib.blake2b(data, digest_size=16).digest()
+        return cls(block.time, block.channels, block.rate, block.frames.shape, digest)
 
 
 class Pipeline:
@@ -314,7 +350,17 @@ class Pipeline:
         self._prep.open(slot, rate)
         self._acc.reset(slot)
         width = len(block.channels) if block.channels is not None else len(self.model.channels)
-        st = _Stream(slot, block.seq, rate, columns, width, block.time, last_seen=now)
+        st = _Stream(
+            slot,
+            block.seq,
+            rate,
+            columns,
+            width,
+            block.time,
+            epoch=block.epoch,
+            first=_First.of(block),
+            last_seen=now,
+        )
         self._streams[stream] = st
         self._slot_stream[slot] = stream
         return st
@@ -337,7 +383,7 @@ class Pipeline:
         return slot
 
     def _restart(self, st: _Stream, block: FrameBlock) -> None:
-        """Forget a stream's windows (a gap, or a new declaration)."""
+        """Forget a stream's windows (a gap, a new declaration, or a producer's new run)."""
         self._prep.close(st.slot)
         self._prep.open(st.slot, st.rate)
         self._acc.reset(st.slot)
@@ -362,19 +408,58 @@ class Pipeline:
 
     # ------------------------------------------------------------------ batch
 
-    def _restarts(self, block: FrameBlock) -> bool:
-        """Whether admitting ``block`` would start its (existing) stream over."""
+    @staticmethod
+    def _new_run(st: _Stream, block: FrameBlock) -> tuple[str, _First | None] | None:
+        """Whether ``block`` begins a new run of its producer on the existing stream ``st``.
+
+        The rule of ``docs/protocol.md``: (a) an ``epoch`` other than the
+        stream's; (b) without an ``epoch``, ``seq`` 0 with ``channels`` or
+        ``rate`` declared, unless the message is a copy of the one that began
+        the stream's run (a retransmission: a duplicate). With the stream's own
+        ``epoch``, the sequence rules apply as to any message.
+
+        Returns
+        -------
+        (reason, first) or None
+            The restart reason (one of
+            :data:`~motiond.daemon.protocol.RESTART_REASONS`) and what
+            identifies the block as the new run's first message; None when
+            the block continues the stream's run.
+        """
+        if block.epoch is not None:
+            if block.epoch == st.epoch:
+                return None
+            return RESTART_EPOCH, _First.of(block)
+        first = _First.of(block)
+        if first is None or first == st.first:
+            return None
+        return RESTART_DECLARED_SEQ0, first
+
+    def _restarts(self, block: FrameBlock, run: tuple[str, _First | None] | None) -> bool:
+        """Whether admitting ``block`` (beginning ``run`` or not) would start its stream over."""
         st = self._streams.get(block.stream)
-        if st is None or block.seq < st.next_seq:
+        if st is None:
+            return False
+        if run is not None:
+            return True
+        if block.seq < st.next_seq:
             return False
         new_rate = block.rate is not None and float(block.rate) != st.rate
         new_width = block.channels is not None and len(block.channels) != st.width
         return block.seq > st.next_seq or new_rate or new_width
 
     def _admit(
-        self, block: FrameBlock, now: float, stats: BatchStats, restart: bool
+        self,
+        block: FrameBlock,
+        now: float,
+        stats: BatchStats,
+        restart: bool,
+        run: tuple[str, _First | None] | None,
     ) -> tuple[_Stream, NDArray[np.floating[Any]]]:
-        """Checks that may reject the block, then its state changes; returns its raw frames."""
+        """Checks that may reject the block, then its state changes; returns its raw frames.
+
+        ``restart`` and ``run`` are :meth:`_restarts` and :meth:`_new_run` of the block.
+        """
         st = self._streams.get(block.stream)
         frames = block.frames
         declared = len(block.channels) if block.channels is not None else None
@@ -388,7 +473,7 @@ class Pipeline:
             st = self._open(block.stream, block, now)
             stats.new_streams += 1
         else:
-            if block.seq < st.next_seq:
+            if run is None and block.seq < st.next_seq:
                 raise _Reject(
                     OUT_OF_ORDER,
                     f"sequence number {block.seq} is below the next expected {st.next_seq} "
@@ -399,7 +484,14 @@ class Pipeline:
             if block.rate is not None and float(block.rate) != st.rate:
                 new_rate = float(block.rate)
                 self._check_rate(new_rate)
-            stats.gaps += int(block.seq > st.next_seq)
+            if run is None:
+                stats.gaps += int(block.seq > st.next_seq)
+            else:
+                # A new run: its seq numbering begins anew, whatever the old run's was.
+                reason, st.first = run
+                stats.restarts[reason] += 1
+                if block.epoch is not None:
+                    st.epoch = block.epoch
             st.columns = new_cols
             st.width = expected
             st.rate = new_rate
@@ -415,8 +507,9 @@ class Pipeline:
         """Run every stage over the blocks that arrived together.
 
         A block that starts its stream over (a sequence gap, a new rate or
-        channel count) first completes the frames its stream already has in
-        this call, so a call gives what one call per block would.
+        channel count, a new run of its producer) first completes the frames
+        its stream already has in this call, so a call gives what one call per
+        block would.
 
         Parameters
         ----------
@@ -448,6 +541,7 @@ class Pipeline:
                 and block.seq == st.next_seq
                 and block.channels is None
                 and block.rate is None
+                and (block.epoch is None or block.epoch == st.epoch)
                 and frames.ndim == 2
                 and frames.shape[1] == st.width
             ):
@@ -458,12 +552,13 @@ class Pipeline:
                 parts.add(st.slot, frames.shape[0], frames, st.columns)
                 pending.add(block.stream)
                 continue
-            restart = self._restarts(block)
+            run = self._new_run(st, block) if st is not None else None
+            restart = self._restarts(block, run)
             if restart and block.stream in pending:
                 preds += self._run(parts, stats)
                 parts, pending = _Parts(), set()
             try:
-                st, frames = self._admit(block, t, stats, restart)
+                st, frames = self._admit(block, t, stats, restart, run)
             except _Reject as rej:
                 stats.rejected[rej.reason] += 1
                 stats.rejected_frames[rej.reason] += int(block.frames.shape[0])

@@ -8,7 +8,12 @@ is one of :data:`REJECT_REASONS`. The reference is ``docs/protocol.md``.
 Ingest (producer -> daemon, one ZeroMQ frame per message) is a msgpack map::
 
     {"v": 1, "stream": "cam1", "seq": 0, "t": 12.5, "frames": <K*D float32 LE>,
-     "channels": ["root.tx", ...], "rate": 120.0}       # last two optional
+     "channels": ["root.tx", ...], "rate": 120.0,       # optional
+     "epoch": "9f2c41d07a6be358"}                        # optional
+
+A producer that restarts starts its stream over: with a new ``epoch``, or
+with a ``seq`` 0 message that declares ``channels`` or ``rate``
+(:data:`RESTART_REASONS`; the pipeline applies the rule).
 
 A single frame is sent the same way, with K = 1: there is no separate
 ``"frame"`` key, so a consumer has one code path and ``"frames"`` is always
@@ -45,10 +50,12 @@ from motiond.errors import FrameError
 __all__ = [
     "DECODE_REASONS",
     "MAX_CHANNELS",
+    "MAX_EPOCH",
     "MAX_STREAM_ID",
     "PROTOCOL_VERSION",
     "PUBLISH_KINDS",
     "REJECT_REASONS",
+    "RESTART_REASONS",
     "STATES",
     "STATUS_TOPIC",
     "FrameBlock",
@@ -78,6 +85,8 @@ MAX_CHANNELS: Final = 4096
 MAX_STR_BYTES: Final = 1024
 #: Most keys in any msgpack map (the known keys plus room for extensions).
 MAX_MAP_KEYS: Final = 64
+#: Longest string ``epoch``, in characters.
+MAX_EPOCH: Final = 64
 
 # Rejection reasons. They are Prometheus label values, so the set is fixed.
 # Raised by decode_ingest:
@@ -119,6 +128,15 @@ REJECT_REASONS: Final = (
     WRONG_SHARD,
 )
 _REASONS = frozenset(REJECT_REASONS)
+
+# Why a stream started over because its producer restarted. They are Prometheus
+# label values (motiond_stream_restarts_total), so the set is fixed.
+RESTART_EPOCH: Final = "epoch"
+RESTART_DECLARED_SEQ0: Final = "declared_seq0"
+#: ``epoch``: a message of another epoch than the stream's; ``declared_seq0``: a
+#: message without an epoch, with ``seq`` 0 and ``channels`` or ``rate``, that is
+#: not a copy of the message that began the stream's run.
+RESTART_REASONS: Final = (RESTART_EPOCH, RESTART_DECLARED_SEQ0)
 
 #: Kinds of published message, the first topic element.
 PUBLISH_KINDS: Final = ("motion", "error", "status")
@@ -191,6 +209,8 @@ class FrameBlock:
         Channel names the message declared.
     rate : float or None
         Frame rate in Hz the message declared.
+    epoch : str, int or None
+        The producer's run the message belongs to (None: the stream's current one).
     """
 
     stream: str
@@ -199,6 +219,7 @@ class FrameBlock:
     frames: NDArray[np.float32]
     channels: tuple[str, ...] | None = None
     rate: float | None = None
+    epoch: str | int | None = None
 
     @property
     def n_frames(self) -> int:
@@ -376,6 +397,9 @@ def decode_ingest(
         and type(payload) is bytes
     ):
         _refuse_header(msg)
+    epoch = msg.get("epoch")
+    if epoch is not None and not _is_epoch(epoch):
+        raise IngestError(BAD_TYPE, _epoch_problem(epoch), stream=stream, seq=seq)
     channels = msg.get("channels")
     rate = msg.get("rate")
     if channels is not None or rate is not None:
@@ -401,7 +425,7 @@ def decode_ingest(
             frames=k,
         )
     frames: NDArray[np.float32] = np.ndarray((k, d), _LE_FLOAT32, payload)
-    block = FrameBlock(stream, seq, float(t), frames, channels, rate)
+    block = FrameBlock(stream, seq, float(t), frames, channels, rate, epoch)
     if check_finite:
         err = _non_finite(block)
         if err is not None:
@@ -446,6 +470,26 @@ def _refuse_header(msg: dict[Any, Any]) -> NoReturn:
         f"'frames' must be msgpack bin (K*D little-endian float32), got {_kind(payload)}; "
         "pack with use_bin_type=True",
     )
+
+
+def _is_epoch(value: object) -> TypeGuard[str | int]:
+    """Whether ``value`` is a valid ``epoch``: a msgpack integer, or 1..64 printable characters."""
+    if isinstance(value, str):
+        return 0 < len(value) <= MAX_EPOCH and value.isprintable()
+    # The integers msgpack encodes (int64 and uint64); it decodes no other.
+    return _is_int(value) and -(2**63) <= value < 2**64
+
+
+def _epoch_problem(value: object) -> str:
+    """What is wrong with an ``epoch`` that :func:`_is_epoch` refuses (an error detail)."""
+    expected = f"'epoch' must be an integer or a string of 1..{MAX_EPOCH} printable characters"
+    if _is_int(value):
+        return f"{expected} (64-bit), got {value}"
+    if not isinstance(value, str):
+        return f"{expected}, got {_kind(value)}"
+    if not 0 < len(value) <= MAX_EPOCH:
+        return f"{expected}, got {len(value)} characters"
+    return f"{expected}, got {_show(value)}, which has unprintable characters"
 
 
 def _declaration(
@@ -544,6 +588,7 @@ def encode_ingest(
     frames: ArrayLike,
     channels: Sequence[str] | None = None,
     rate: float | None = None,
+    epoch: str | int | None = None,
 ) -> bytes:
     """Encode one ingest message (for producers: replay, tests, benchmarks).
 
@@ -561,6 +606,9 @@ def encode_ingest(
         Channel names; send them with a stream's first message.
     rate : float, optional
         Frame rate in Hz; send it with a stream's first message.
+    epoch : str or int, optional
+        The producer's run: one value per run (its start time, a random id),
+        so that a restarted producer starts its stream over.
 
     Returns
     -------
@@ -604,6 +652,10 @@ def encode_ingest(
         if not (math.isfinite(rate) and rate > 0):
             raise IngestError(BAD_RATE, f"rate must be > 0 Hz, got {rate}", stream=stream)
         msg["rate"] = float(rate)
+    if epoch is not None:
+        if not _is_epoch(epoch):
+            raise IngestError(BAD_TYPE, _epoch_problem(epoch), stream=stream)
+        msg["epoch"] = epoch
     packed: bytes = msgpack.packb(msg, use_bin_type=True)
     return packed
 

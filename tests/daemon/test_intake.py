@@ -3,7 +3,7 @@
 :class:`Feed` drives an :class:`Intake` and its pipeline in the order the server
 does (``add`` each message of a batch, flushing when asked; reject the non-finite
 blocks; one ``Pipeline.process`` call; ``settle``) and counts what the server's
-metrics count: rejected messages by reason, frames taken, gaps.
+metrics count: rejected messages by reason, frames taken, gaps, restarts.
 """
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ class Feed:
         self.frames = 0
         #: Sequence gaps (motiond_stream_gaps_total).
         self.gaps = 0
+        #: Producers' new runs by reason (motiond_stream_restarts_total).
+        self.restarts: Counter[str] = Counter()
 
     def receive(self, messages: list[bytes]) -> None:
         """One received batch of ``messages``, as the loop takes them."""
@@ -67,6 +69,7 @@ class Feed:
             self.rejected.update(stats.rejected)
             self.frames += stats.frames
             self.gaps += stats.gaps
+            self.restarts.update(stats.restarts)
             self.intake.settle(batch, blocks, stats)
 
     def reload(self) -> None:
@@ -256,3 +259,62 @@ def test_add_flushes_the_batch_before_a_message_whose_width_a_declaration_decide
     feed.process(after)
     assert feed.intake.declared["s"] == Declaration(tuple(golf.channels), 120.0)
     assert feed.rejected == Counter()
+
+
+def test_a_restarted_producer_is_taken_again_with_its_new_declaration(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    """Stream s sent the model's 50 channels up to seq 400; its producer restarts and
+    declares all 62 of the file at seq 0, followed by undeclared 62-value frames in the
+    same received batch."""
+    golf = motions["golf"]
+    full = golf.frames.astype(np.float32)
+    model_cols = [golf.channels.index(c) for c in load_recogniser(tiny_bundle).channels]
+    narrow = full[:, model_cols]
+    feed = Feed(tiny_bundle)
+    feed.receive(
+        [encode_ingest("s", i, i / 120, narrow[i % 100 : i % 100 + 1]) for i in range(401)]
+    )
+    assert feed.intake.pipeline._streams["s"].next_seq == 401
+    declare = {"channels": list(golf.channels), "rate": 120.0}
+    run = [encode_ingest("s", 0, 90.0, full[:1], **declare)]
+    run += [encode_ingest("s", i, 90 + i / 120, full[i : i + 1]) for i in range(1, 30)]
+    feed.receive(run)
+    assert feed.rejected == Counter()
+    assert feed.restarts == Counter({"declared_seq0": 1})
+    assert feed.frames == 401 + 30
+    held = feed.intake.pipeline._streams["s"]
+    assert (held.next_seq, held.width, held.t0) == (30, 62, 90.0)
+    assert feed.intake.declared["s"] == Declaration(tuple(golf.channels), 120.0)
+    # A copy of the new run's first message is a retransmission, still refused.
+    feed.receive(run[:1])
+    assert feed.rejected == Counter({"out_of_order": 1})
+    assert feed.restarts == Counter({"declared_seq0": 1})
+
+
+def test_a_bad_epoch_is_refused_and_leaves_the_stream_as_it_was(
+    tiny_bundle: Path, motions: dict[str, Motion]
+) -> None:
+    full, _ = golf_declared(motions)
+    model_cols = [motions["golf"].channels.index(c) for c in load_recogniser(tiny_bundle).channels]
+    frames = full[:, model_cols]
+    feed = Feed(tiny_bundle)
+    feed.receive([encode_ingest("s", i, i / 120, frames[i : i + 1], epoch="a") for i in range(4)])
+    bad: list[Any] = [1.5, True, None, "", "x" * 65, "a\nb", [1], {"run": 1}, b"a"]
+    raws = []
+    for epoch in bad:
+        msg = {"v": 1, "stream": "s", "seq": 4, "t": 4 / 120, "frames": frames[4:5].tobytes()}
+        raws.append(msgpack.packb({**msg, "epoch": epoch}, use_bin_type=True))
+    feed.receive(raws[:2] + raws[3:])
+    # nil is no epoch (as for channels and rate): seq 4 of the stream's run, taken.
+    assert feed.rejected == Counter({"bad_type": len(bad) - 1})
+    feed.receive(raws[2:3])
+    assert feed.rejected == Counter({"bad_type": len(bad) - 1})
+    held = feed.intake.pipeline._streams["s"]
+    assert (held.next_seq, held.epoch) == (5, "a")
+    assert feed.restarts == Counter()
+    # The longest string and the widest integers are epochs.
+    for seq, epoch in enumerate(("x" * 64, -(2**63), 2**64 - 1, "a"), start=5):
+        feed.receive([encode_ingest("s", 0, seq / 120, frames[seq : seq + 1], epoch=epoch)])
+    assert feed.restarts == Counter({"epoch": 4})
+    assert feed.rejected == Counter({"bad_type": len(bad) - 1})

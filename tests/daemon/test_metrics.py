@@ -7,7 +7,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from motiond.daemon.metrics import HANDSHAKE_KINDS, DaemonMetrics
-from motiond.daemon.protocol import PUBLISH_KINDS, REJECT_REASONS
+from motiond.daemon.protocol import PUBLISH_KINDS, REJECT_REASONS, RESTART_REASONS
 
 TYPES = {
     "motiond_messages_received": "counter",
@@ -20,6 +20,7 @@ TYPES = {
     "motiond_stream_evictions": "counter",
     "motiond_streams_refused": "counter",
     "motiond_stream_gaps": "counter",
+    "motiond_stream_restarts": "counter",
     "motiond_internal_errors": "counter",
     "motiond_end_to_end_latency_seconds": "histogram",
     "motiond_inference_seconds": "histogram",
@@ -76,6 +77,9 @@ def test_fixed_label_values_exist_at_zero(metrics: DaemonMetrics) -> None:
     assert got[("motiond_reloads_total", (("result", "ok"),))] == 0
     assert got[("motiond_reloads_total", (("result", "failed"),))] == 0
     assert got[("motiond_stream_evictions_total", (("reason", "ttl"),))] == 0
+    assert RESTART_REASONS == ("epoch", "declared_seq0")
+    for reason in RESTART_REASONS:
+        assert got[("motiond_stream_restarts_total", (("reason", reason),))] == 0
 
 
 def test_batch_updates(metrics: DaemonMetrics) -> None:
@@ -88,6 +92,7 @@ def test_batch_updates(metrics: DaemonMetrics) -> None:
     metrics.set_active_streams(3)
     metrics.evicted("ttl", 2)
     metrics.refused_stream()
+    metrics.restarted("epoch", 2)
     metrics.observe_latency([0.001, 0.002, 2.0])
     metrics.observe_inference(0.0005, frames=300)
     metrics.reloaded(ok=True)
@@ -106,6 +111,8 @@ def test_batch_updates(metrics: DaemonMetrics) -> None:
     assert got[("motiond_active_streams", ())] == 3
     assert got[("motiond_stream_evictions_total", (("reason", "ttl"),))] == 2
     assert got[("motiond_streams_refused_total", ())] == 1
+    assert got[("motiond_stream_restarts_total", (("reason", "epoch"),))] == 2
+    assert got[("motiond_stream_restarts_total", (("reason", "declared_seq0"),))] == 0
     assert got[("motiond_end_to_end_latency_seconds_count", ())] == 3
     assert got[("motiond_end_to_end_latency_seconds_bucket", (("le", "0.001"),))] == 1
     assert got[("motiond_end_to_end_latency_seconds_bucket", (("le", "5e-05"),))] == 0
@@ -134,6 +141,8 @@ def test_unknown_fixed_labels_are_refused(metrics: DaemonMetrics) -> None:
         metrics.published_messages("prediction")
     with pytest.raises(ValueError, match="eviction reason"):
         metrics.evicted("full")
+    with pytest.raises(ValueError, match="restart reason"):
+        metrics.restarted("gap")
 
 
 def test_registries_are_independent() -> None:

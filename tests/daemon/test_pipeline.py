@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from motiond.daemon.protocol import (
     RATE_UNSUPPORTED,
     TOO_MANY_STREAMS,
     WRONG_SHARD,
+    WRONG_SIZE,
     FrameBlock,
     shard_of,
 )
@@ -488,3 +490,185 @@ def test_a_gap_also_forgets_the_smoothing_history(
     assert [p.label for p in after] == [p.label for p in fresh]
     # The history the gap dropped would have outvoted the first sit windows.
     assert before[-1].label != fresh[0].label
+
+
+# ------------------------------------------------------------- a producer's new run
+
+
+def _epoch_blocks(stream: str, frames: np.ndarray, k: int, epoch: str | int | None, **kw: object):
+    """:func:`_blocks`, every block carrying ``epoch``."""
+    return [replace(b, epoch=epoch) for b in _blocks(stream, frames, k, **kw)]  # type: ignore[arg-type]
+
+
+def _at_seq_400(model: Recogniser, walk: np.ndarray, epoch: str | None = None) -> Pipeline:
+    """A pipeline holding stream s at seq 400: walk's first 401 frames, one per message."""
+    pipe = Pipeline(model, UNSMOOTHED)
+    blocks = _epoch_blocks("s", walk[:401], 1, epoch, rate=120.0)
+    assert blocks[-1].seq == 400
+    assert _run(pipe, blocks)
+    assert pipe._streams["s"].next_seq == 401
+    return pipe
+
+
+def _same(got: list[Prediction], want: list[Prediction]) -> None:
+    assert len(want) > 3
+    assert [(p.frames, p.label, p.time_start) for p in got] == [
+        (p.frames, p.label, p.time_start) for p in want
+    ]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-6)
+
+
+def test_a_declaring_seq_0_starts_a_stream_at_seq_400_over(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    """A producer that restarts (or a second `motiond replay`) sends seq 0 with its
+    declaration again: the stream starts over as a new one would, not out_of_order."""
+    walk = _model_frames(model, motions["walk"])
+    sit = _model_frames(model, motions["sit"])
+    pipe = _at_seq_400(model, walk)
+    again = _blocks("s", sit, 10, t0=50.0, rate=120.0)  # seq 0 declares the rate
+    preds, errors, stats = pipe.process(again[:1])
+    assert errors == []
+    assert stats.restarts == Counter({"declared_seq0": 1})
+    assert stats.gaps == 0
+    got = preds + _run(pipe, again[1:])
+    assert pipe._streams["s"].next_seq == len(again)
+    fresh = _run(Pipeline(model, UNSMOOTHED), again)
+    _same(got, fresh)  # windows and resampler started over, at the new run's t
+    # Its predictions go on numbering: subscribers see no gap.
+    assert got[0].seq > 0
+    assert [p.seq for p in got] == list(range(got[0].seq, got[0].seq + len(got)))
+
+
+def test_a_new_epoch_starts_the_stream_over(model: Recogniser, motions: dict[str, Motion]) -> None:
+    walk = _model_frames(model, motions["walk"])
+    sit = _model_frames(model, motions["sit"])
+    pipe = _at_seq_400(model, walk, epoch="run-1")
+    # The new run declares nothing and need not begin at seq 0: its numbering is its own.
+    new = _epoch_blocks("s", sit, 10, 2, seq0=7, t0=50.0)
+    preds, errors, stats = pipe.process(new[:1])
+    assert errors == []
+    assert stats.restarts == Counter({"epoch": 1})
+    assert stats.gaps == 0
+    assert pipe._streams["s"].epoch == 2
+    got = preds + _run(pipe, new[1:])
+    _same(got, _run(Pipeline(model, UNSMOOTHED), new))
+    # An integer epoch is not the string of its digits.
+    _, errors, stats = pipe.process(_epoch_blocks("s", sit[:10], 10, "2"))
+    assert (errors, stats.restarts) == ([], Counter({"epoch": 1}))
+
+
+def test_a_repeated_seq_of_the_same_epoch_is_still_refused(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    pipe = _at_seq_400(model, walk, epoch="run-1")
+    clean = _at_seq_400(model, walk, epoch="run-1")
+    first = replace(_blocks("s", walk[:1], 1, rate=120.0)[0], epoch="run-1")
+    dupes = [
+        first,  # the run's first message again, declaration and all
+        replace(first, time=9.0),  # another seq 0 of this run
+        FrameBlock("s", 400, 400 / 120, walk[400:401], epoch="run-1"),
+        FrameBlock("s", 399, 399 / 120, walk[399:400], None, 120.0, "run-1"),
+    ]
+    for block in dupes:
+        preds, errors, stats = pipe.process([block])
+        assert [e.reason for e in errors] == [OUT_OF_ORDER], block
+        assert (preds, stats.restarts, stats.messages) == ([], Counter(), 0)
+    held = pipe._streams["s"]
+    assert (held.next_seq, held.epoch) == (401, "run-1")
+    # The stream goes on as if the duplicates never came.
+    rest = _epoch_blocks("s", walk[401:], 1, "run-1", seq0=401, t0=401 / 120)
+    got, want = _run(pipe, rest), _run(clean, rest)
+    assert len(want) > 3
+    assert [(p.seq, p.frames, p.label, p.distance) for p in got] == [
+        (p.seq, p.frames, p.label, p.distance) for p in want
+    ]
+
+
+def test_a_message_without_epoch_continues_the_streams_epoch(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    pipe = Pipeline(model, UNSMOOTHED)
+    clean = Pipeline(model, UNSMOOTHED)
+    blocks = _blocks("s", walk, 10, rate=120.0)
+    # Only the first message names the run (the epoch's key is optional after it).
+    blocks[0] = replace(blocks[0], epoch="run-1")
+    got, want = _run(pipe, blocks[:5]), _run(clean, blocks[:5])
+    # Then the same epoch again: the same run, no restart, no gap.
+    blocks[5] = replace(blocks[5], epoch="run-1")
+    for block in blocks[5:]:
+        preds, errors, stats = pipe.process([block])
+        assert (errors, stats.restarts, stats.gaps) == ([], Counter(), 0)
+        got += preds
+    want += _run(clean, blocks[5:])
+    assert pipe._streams["s"].epoch == "run-1"
+    assert [(p.seq, p.frames, p.label) for p in got] == [(p.seq, p.frames, p.label) for p in want]
+    # Without an epoch, an older seq is still a duplicate.
+    _, errors, _ = pipe.process([replace(blocks[3], epoch=None)])
+    assert [e.reason for e in errors] == [OUT_OF_ORDER]
+
+
+def test_a_copy_of_the_runs_first_message_is_a_duplicate(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    """Without an epoch, a declaring seq 0 is a new run unless it is the very message that
+    began the current one (same t, declaration and frames): a retransmission."""
+    walk = _model_frames(model, motions["walk"])
+    pipe = Pipeline(model, UNSMOOTHED)
+    blocks = _blocks("s", walk[:100], 10, rate=120.0)
+    _run(pipe, blocks)
+    copy = replace(blocks[0], frames=blocks[0].frames.copy())
+    _, errors, stats = pipe.process([copy])
+    assert ([e.reason for e in errors], stats.restarts) == ([OUT_OF_ORDER], Counter())
+    # Anything else in it makes it another message: a new run.
+    for other in (
+        replace(copy, time=0.5),
+        replace(copy, frames=copy.frames + 1),
+        replace(copy, frames=walk[:20]),
+        replace(copy, rate=None, channels=tuple(model.channels)),
+    ):
+        _, errors, stats = pipe.process([other])
+        assert (errors, stats.restarts) == ([], Counter({"declared_seq0": 1})), other
+        # That new run's own first message is the one a copy is compared with now.
+        _, errors, _ = pipe.process([replace(other)])
+        assert [e.reason for e in errors] == [OUT_OF_ORDER]
+    # A seq 0 that declares nothing begins no run: it is just an old seq.
+    _, errors, _ = pipe.process([replace(copy, time=7.0, rate=None)])
+    assert [e.reason for e in errors] == [OUT_OF_ORDER]
+
+
+def test_a_new_run_inside_one_call_equals_separate_calls(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    sit = _model_frames(model, motions["sit"])
+    blocks = _blocks("s", walk[:300], 30, rate=120.0) + _blocks("s", sit, 30, t0=9.0, rate=120.0)
+    blocks += _epoch_blocks("s", walk[:300], 30, "e", seq0=3, t0=20.0)
+    separate = Pipeline(model, UNSMOOTHED)
+    want = _run(separate, blocks)
+    preds, errors, stats = Pipeline(model, UNSMOOTHED).process(blocks)
+    assert errors == []
+    assert stats.restarts == Counter({"declared_seq0": 1, "epoch": 1})
+    assert [(p.seq, p.frames, p.label, p.time_start) for p in preds] == [
+        (p.seq, p.frames, p.label, p.time_start) for p in want
+    ]
+
+
+def test_a_refused_new_run_leaves_the_stream_as_it_was(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    walk = _model_frames(model, motions["walk"])
+    pipe = _at_seq_400(model, walk, epoch="run-1")
+    d = len(model.channels)
+    for block, reason in (
+        (FrameBlock("s", 0, 0.0, walk[:1], None, 1e-9, "run-2"), RATE_UNSUPPORTED),
+        (FrameBlock("s", 0, 0.0, np.zeros((1, 3), np.float32), ("a", "b", "c")), CHANNELS_MISMATCH),
+        (FrameBlock("s", 0, 0.0, np.zeros((1, d + 1), np.float32), None, 120.0), WRONG_SIZE),
+    ):
+        _, errors, stats = pipe.process([block])
+        assert [e.reason for e in errors] == [reason]
+        assert stats.restarts == Counter()
+    held = pipe._streams["s"]
+    assert (held.next_seq, held.epoch, held.rate) == (401, "run-1", 120.0)

@@ -78,6 +78,30 @@ def test_declared_channels_set_the_width_and_unknown_keys_are_ignored() -> None:
     assert block.frames.shape == (3, 2)
 
 
+def test_epoch_is_an_integer_or_a_short_string() -> None:
+    assert decode(pack(good())).epoch is None
+    assert decode(pack(good(epoch=None))).epoch is None  # nil: no epoch
+    for epoch in ("9f2c41d07a6be358", "x" * p.MAX_EPOCH, "é", 0, -(2**63), 2**64 - 1):
+        assert decode(pack(good(epoch=epoch))).epoch == epoch
+    block = decode(pack(good(epoch=7)))
+    assert type(block.epoch) is int
+
+
+def test_a_bad_epoch_says_what_is_wrong_and_names_the_message() -> None:
+    for epoch, why in (
+        (2.0, "got float"),
+        ("x" * 65, "got 65 characters"),
+        ("a\tb", "unprintable"),
+    ):
+        with pytest.raises(p.IngestError) as info:
+            decode(pack(good(epoch=epoch)))
+        assert (info.value.reason, info.value.stream, info.value.seq) == ("bad_type", "s1", 3)
+        assert "'epoch' must be an integer or a string of 1..64 printable characters" in (
+            info.value.detail
+        )
+        assert why in info.value.detail
+
+
 def test_t_may_be_an_integer_and_frames_are_little_endian() -> None:
     big = frames().astype(">f4").tobytes()
     block = decode(pack(good(t=2, frames=big)))
@@ -127,6 +151,13 @@ REJECTIONS: list[tuple[str, bytes, dict[str, Any]]] = [
     ("bad_type", pack(good(channels="abc")), {}),
     ("bad_type", pack(good(channels=[1, 2, 3])), {}),
     ("bad_type", pack(good(rate="fast")), {}),
+    ("bad_type", pack(good(epoch=1.5)), {}),
+    ("bad_type", pack(good(epoch=True)), {}),
+    ("bad_type", pack(good(epoch="")), {}),
+    ("bad_type", pack(good(epoch="x" * (p.MAX_EPOCH + 1))), {}),
+    ("bad_type", pack(good(epoch="run\n1")), {}),
+    ("bad_type", pack(good(epoch=b"run-1")), {}),
+    ("bad_type", pack(good(epoch=["run-1"])), {}),
     ("unsupported_version", pack(good(v=2)), {}),
     ("unsupported_version", pack(good(v=0)), {}),
     ("wrong_size", pack(good(frames=b"")), {}),
@@ -270,6 +301,11 @@ def blocks(draw: st.DrawFn) -> dict[str, Any]:
         "frames": np.array(values, dtype=np.float32).reshape(k, d),
         "channels": channels,
         "rate": draw(st.none() | st.floats(1e-3, 1e4)),
+        "epoch": draw(
+            st.none()
+            | st.integers(-(2**63), 2**64 - 1)
+            | st.text(min_size=1, max_size=p.MAX_EPOCH).filter(str.isprintable)
+        ),
     }
 
 
@@ -285,6 +321,7 @@ def test_round_trip(spec: dict[str, Any]) -> None:
     np.testing.assert_array_equal(block.frames, spec["frames"])
     assert block.channels == (None if spec["channels"] is None else tuple(spec["channels"]))
     assert block.rate == spec["rate"]
+    assert block.epoch == spec["epoch"]
 
 
 def test_encode_refuses_what_decode_would_reject() -> None:
@@ -299,6 +336,11 @@ def test_encode_refuses_what_decode_would_reject() -> None:
         ("bad_channels", {"channels": ["a", "a", "b"]}),
         ("bad_channels", {"channels": ["a", "b", "c\n"]}),
         ("bad_rate", {"rate": 0.0}),
+        ("bad_type", {"epoch": ""}),
+        ("bad_type", {"epoch": "x" * (p.MAX_EPOCH + 1)}),
+        ("bad_type", {"epoch": 2**64}),
+        ("bad_type", {"epoch": 1.0}),
+        ("bad_type", {"epoch": True}),
     ]
     for reason, change in cases:
         args: dict[str, Any] = {"stream": "s", "seq": 0, "t": 0.0, "frames": frames(), **change}
@@ -328,6 +370,7 @@ field_values = {
     "frames": st.binary(max_size=64) | msgpack_values,
     "channels": st.lists(st.sampled_from(["a", "b", "c", ""]), max_size=4) | msgpack_values,
     "rate": st.floats() | msgpack_values,
+    "epoch": st.text(max_size=70) | msgpack_values,
 }
 messages = st.fixed_dictionaries({}, optional=field_values)
 
