@@ -5,7 +5,9 @@ daemon's ingest endpoint; given several endpoints (daemons sharing the
 streams), each stream goes to the one :func:`~motiond.daemon.protocol.shard_of`
 names. Each stream's first message declares its channels
 and frame rate; every message carries ``frames_per_message`` frames (the last
-of a file may carry fewer). With ``rate="realtime"`` each message leaves when
+of a file may carry fewer) and the run's ``epoch``, a random id per call, so
+that a daemon starts the streams of a second replay over instead of refusing
+their sequence numbers as old. With ``rate="realtime"`` each message leaves when
 its last frame would have been captured, on one monotonic schedule for all
 streams (staggered across one message period so they do not arrive in
 bursts); ``rate="max"`` sends as fast as PUSH accepts. Timestamps ``t`` are
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import secrets
 import threading
 import time
 from collections.abc import Sequence
@@ -27,7 +30,7 @@ import numpy as np
 import zmq
 from numpy.typing import NDArray
 
-from motiond.daemon.protocol import check_stream_id, encode_ingest, shard_of
+from motiond.daemon.protocol import MAX_EPOCH, check_stream_id, encode_ingest, shard_of
 from motiond.daemon.security import CurveClient, apply_client
 from motiond.errors import ConfigError, FrameError, MotiondError
 from motiond.models.motion import Motion
@@ -128,6 +131,7 @@ def replay(
     send_timeout: float = 10.0,
     context: zmq.Context[Any] | None = None,
     stop: threading.Event | None = None,
+    epoch: str | None = None,
 ) -> ReplayStats:
     """Replay motion files as ``streams`` live streams to the ZeroMQ endpoint ``to``.
 
@@ -159,6 +163,9 @@ def replay(
         Default: a new one, terminated at the end.
     stop : threading.Event, optional
         Set it to end the replay early.
+    epoch : str, optional
+        The ``epoch`` every message carries; default: 16 random hex digits,
+        another for each call.
 
     Returns
     -------
@@ -186,6 +193,13 @@ def replay(
         ids = [check_stream_id(f"{stream_prefix}{i}") for i in range(streams)]
     except FrameError as err:
         raise ConfigError(f"stream prefix {stream_prefix!r}: {err.detail}") from None
+    if epoch is None:
+        epoch = secrets.token_hex(8)
+    elif not 0 < len(epoch) <= MAX_EPOCH or not epoch.isprintable():
+        raise ConfigError(
+            f"epoch must be 1..{MAX_EPOCH} printable characters, got {epoch[:80]!r}; "
+            "leave it out for a random one"
+        )
     motions = [_motion(s) for s in sources]
     arrays = [np.ascontiguousarray(m.frames, dtype=np.float32) for m in motions]
     state = []
@@ -246,6 +260,7 @@ def replay(
                 block,
                 channels=s.channels if first else None,
                 rate=s.rate if first else None,
+                epoch=epoch,
             )
             _send(socks[s.shard], data, endpoints[s.shard], send_timeout)
             last_send = time.monotonic()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from typing import Any
@@ -109,6 +110,34 @@ def test_realtime_pacing_interleaves_streams(pull) -> None:
     assert stats.frames == 40
 
 
+def test_every_message_of_a_replay_carries_its_epoch(pull) -> None:
+    """One epoch per replay, on every message of every stream: a daemon tells a second
+    replay from the first by it (their seq numbers are the same)."""
+    sock, address = pull
+    epochs = []
+    for given in (None, None, "run-7"):
+        thread, result = run_in_thread(
+            sources=[short_motion()],
+            to=address,
+            streams=2,
+            rate="max",
+            frames_per_message=5,
+            epoch=given,
+        )
+        blocks = receive_all(sock, thread, 2)
+        thread.join(5)
+        assert "error" not in result, result.get("error")
+        assert len(blocks) == 8
+        assert [b.seq for b in blocks if b.stream == "replay-0"] == [0, 1, 2, 3]
+        assert len({b.epoch for b in blocks}) == 1
+        epochs.append(blocks[0].epoch)
+    first, second, given = epochs
+    assert isinstance(first, str)
+    assert re.fullmatch("[0-9a-f]{16}", first)
+    assert first != second
+    assert given == "run-7"
+
+
 def test_streams_go_to_their_shard(bind, pull) -> None:
     first, a = pull
     second, b = bind(zmq.PULL)
@@ -171,6 +200,8 @@ def test_argument_errors() -> None:
         replay([short_motion()], "tcp://127.0.0.1:1", rate="fast")
     with pytest.raises(ConfigError, match="at least one endpoint"):
         replay([short_motion()], [])
+    with pytest.raises(ConfigError, match=r"epoch must be 1\.\.64 printable characters"):
+        replay([short_motion()], "tcp://127.0.0.1:1", epoch="")
 
 
 @pytest.mark.data

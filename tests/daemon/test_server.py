@@ -16,7 +16,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +139,55 @@ def test_metrics_and_health_over_http(replayed: Replayed) -> None:
     assert sample(got, "motiond_model_info", **model.info()) == 1
     assert sample(got, "motiond_internal_errors_total", stage="batch") == 0
     assert sample(got, "motiond_stream_gaps_total") == 0
+
+
+def test_a_second_replay_of_the_same_streams_is_taken(
+    tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]
+) -> None:
+    """`motiond replay FILE --streams 2`, twice, against one daemon: the second run's
+    streams come back with seq 0 (and a new epoch); the daemon starts them over instead of
+    refusing every message as out_of_order, and classifies both runs."""
+    path = tiny_held_out[0][0]
+    config = make_config(tiny_bundle)
+    ctx = zmq.Context()
+    try:
+        with serving(config) as server:
+            sub = Subscriber.connect(ctx, str(server.publish_endpoint))
+            probes = wait_subscribed(server, pusher(ctx, server.ingest_endpoints[0]), sub)
+            runs = [replay_as_fast_as_taken([path], server.ingest_endpoints[0], 2, 4, ctx)]
+            runs.append(replay_as_fast_as_taken([path], server.ingest_endpoints[0], 2, 4, ctx))
+            sent = sum(stats.messages for stats, _ in runs)
+            wait_for(
+                lambda: metric(server, "motiond_messages_received_total") == probes + sent,
+                what="both replays received",
+            )
+            # What one pipeline gives for the first run, then the second as a new run.
+            second = [replace(b, epoch="second") for b in runs[1][1]]
+            expected = offline(tiny_bundle, config, runs[0][1], second)
+            n = sum(len(v) for v in expected.values())
+            sub.collect(lambda: len(sub.motion) >= n, what=f"{n} predictions")
+            sub.quiet()
+            got = sub.by_stream()
+            assert sorted(got) == ["replay-0", "replay-1"]
+            for stream, preds in got.items():
+                half = len(expected[stream]) // 2
+                assert half > 3
+                assert [p["seq"] for p in preds] == list(range(2 * half))
+                assert_same(preds[:half], expected[stream][:half])
+                assert_same(preds[half:], expected[stream][half:])
+                # The second run's windows started over, on its own producer clock.
+                assert preds[half]["frames"] == preds[0]["frames"]
+                assert preds[half]["t_start"] > preds[0]["t_start"]
+            assert sub.errors == []
+            assert metric(server, "motiond_messages_rejected_total", reason="out_of_order") == 0
+            assert metric(server, "motiond_stream_restarts_total", reason="epoch") == 2
+            assert metric(server, "motiond_stream_restarts_total", reason="declared_seq0") == 0
+            assert metric(server, "motiond_stream_gaps_total") == 0
+            assert metric(server, "motiond_frames_received_total") == sum(
+                stats.frames for stats, _ in runs
+            )
+    finally:
+        ctx.destroy(linger=0)
 
 
 # ------------------------------------------------------------------ (b) bad input
