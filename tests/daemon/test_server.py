@@ -155,6 +155,13 @@ def test_a_second_replay_of_the_same_streams_is_taken(
             sub = Subscriber.connect(ctx, str(server.publish_endpoint))
             probes = wait_subscribed(server, pusher(ctx, server.ingest_endpoints[0]), sub)
             runs = [replay_as_fast_as_taken([path], server.ingest_endpoints[0], 2, 4, ctx)]
+            # A restarted producer's old connection is gone. Two live PUSH sockets would be
+            # fair-queued into one another, and an epoch that comes back begins its run again.
+            first = probes + runs[0][0].messages
+            wait_for(
+                lambda: metric(server, "motiond_messages_received_total") == first,
+                what="the first replay received",
+            )
             runs.append(replay_as_fast_as_taken([path], server.ingest_endpoints[0], 2, 4, ctx))
             sent = sum(stats.messages for stats, _ in runs)
             wait_for(
