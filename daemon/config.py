@@ -262,6 +262,13 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         minimum=0,
     ),
     Setting(
+        "status_interval_seconds",
+        float,
+        5.0,
+        "seconds between two status/ heartbeats for late subscribers; 0 turns them off",
+        minimum=0,
+    ),
+    Setting(
         "curve_secret_key",
         str,
         "",
@@ -310,6 +317,7 @@ class DaemonConfig:
     sndhwm: int
     linger_ms: int
     drain_seconds: float
+    status_interval_seconds: float
     curve_secret_key: str
     curve_allow_dir: str
     log_level: str

@@ -26,6 +26,11 @@ the log lines. The metrics HTTP server, the ZAP authenticator (CURVE) and a
 model reload run in threads of their own; a reload hands its result to the
 loop, which swaps it in between two batches.
 
+Between state changes the loop also publishes ``status/`` every
+``status_interval_seconds`` as a heartbeat (``"heartbeat": true``, with
+``uptime_seconds``), so that a subscriber that connects late learns the
+state within one interval.
+
 Nothing a client sends can stop the loop: a rejected message is counted,
 reported on ``error/<stream>/`` and dropped; an unexpected exception while
 handling one message or one batch is logged, counted
@@ -43,6 +48,7 @@ STOPPING (:mod:`motiond.daemon.notify`).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import threading
@@ -158,6 +164,7 @@ class Server:
         self._errors = ThrottledLog(log)
         self._watchdog = watchdog_interval()
         self._next_watchdog = 0.0
+        self._started_at = 0.0  # clock() when start() began, for uptime_seconds
 
     # ------------------------------------------------------------ control
 
@@ -207,6 +214,7 @@ class Server:
         if self._started:
             raise RuntimeError("the server is already started")
         self._started = True
+        self._started_at = self.clock()
         try:
             self._start()
         except BaseException:
@@ -342,6 +350,9 @@ class Server:
 
     def _loop(self) -> None:
         next_evict = self.clock() + EVICT_INTERVAL
+        interval = self.config.status_interval_seconds
+        # The ready of start() was the first status of the period.
+        next_heartbeat = self.clock() + interval if interval > 0 else math.inf
         monitors = set(self._monitor.sockets) if self._monitor is not None else set()
         ingest = set(self._ingest)
         while not self._stop.is_set():
@@ -358,6 +369,9 @@ class Server:
             if now >= next_evict:
                 self._evict(now)
                 next_evict = now + EVICT_INTERVAL
+            if now >= next_heartbeat and not self._stop.is_set():
+                self._heartbeat(now)
+                next_heartbeat = now + interval
             if self._watchdog is not None and now >= self._next_watchdog:
                 notify("WATCHDOG=1")
                 self._next_watchdog = now + self._watchdog
@@ -465,6 +479,12 @@ class Server:
         self._publish(
             encode_status(state, session=self.session, model=model, extra=extra), "status"
         )
+
+    def _heartbeat(self, now: float) -> None:
+        """Publish the current state again, for subscribers that missed its change."""
+        state = "reloading" if self._reload_thread is not None else "ready"
+        extra = {"heartbeat": True, "uptime_seconds": round(now - self._started_at, 3)}
+        self._publish_status(state, extra)
 
     def _evict(self, now: float) -> None:
         try:

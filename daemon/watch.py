@@ -9,6 +9,12 @@ subscriber (it was too slow, past the daemon's ``sndhwm``), which is reported
 on stderr with the number missed. A new ``session`` (the daemon restarted) or a
 ``seq`` that starts over (the stream was forgotten and came back) resets the
 count for that stream.
+
+Status messages go to stderr as one line each, except the daemon's periodic
+heartbeats (``"heartbeat": true``): in text, a heartbeat is printed only when
+it says something new, the first state heard of a daemon run (a watch started
+after the daemon) or a state that differs from the last one heard of it; with
+``json_lines`` every status message is printed.
 """
 
 from __future__ import annotations
@@ -125,7 +131,9 @@ def watch(
         Also print rejected inputs (``error/`` topics).
     json_lines : bool
         Print each message as one JSON object (with a ``kind`` key) instead of
-        a text line; status messages then go to ``out`` too.
+        a text line; status messages then go to ``out`` too, heartbeats
+        included (in text, a heartbeat repeating the last state heard of its
+        daemon run is not printed).
     count : int, optional
         Stop after this many predictions.
     timeout : float, optional
@@ -151,6 +159,8 @@ def watch(
     stats = WatchStats()
     # stream -> (session, last seq): gaps are counted within one daemon session.
     last: dict[str, tuple[str, int]] = {}
+    # session -> last state heard: a heartbeat repeating it is not printed in text.
+    states: dict[str, Any] = {}
     ctx = context or zmq.Context()
     sock = ctx.socket(zmq.SUB)
     sock.linger = 0
@@ -191,9 +201,16 @@ def watch(
                 print(line, file=out)
             else:
                 stats.statuses += 1
+                session, state = str(payload.get("session")), payload.get("state")
+                repeated = (
+                    payload.get("heartbeat") is True
+                    and session in states
+                    and states[session] == state
+                )
+                states[session] = state
                 if json_lines:
                     print(_dump(kind, payload), file=out)
-                else:
+                elif not repeated:
                     model = payload.get("model") or {}
                     print(
                         f"watch: daemon {str(payload.get('session'))[:8]} {payload.get('state')}"

@@ -55,6 +55,14 @@ def test_config_has_one_attribute_per_setting() -> None:
     )
 
 
+def test_status_interval_defaults_to_five_seconds_and_zero_turns_it_off() -> None:
+    assert load_config(None, {}, BASE).status_interval_seconds == 5.0
+    env = {"MOTIOND_STATUS_INTERVAL_SECONDS": "0"}
+    assert load_config(None, env, BASE).status_interval_seconds == 0.0
+    with pytest.raises(ConfigError, match=r"status_interval_seconds \(flag"):
+        load_config(None, env, {**BASE, "status_interval_seconds": "-0.1"})
+
+
 def test_precedence(tmp_path: Path) -> None:
     path = toml(tmp_path, 'model = "from-file"\ntop_k = 4\nsmoothing_windows = 2\nsndhwm = 7\n')
     env = {"MOTIOND_TOP_K": "5", "MOTIOND_SMOOTHING_WINDOWS": "3", "MOTIOND_MODEL": "from-env"}
@@ -73,6 +81,8 @@ CASES: list[tuple[str, str, str, Any, Any]] = [
     ("top_k", " 5 ", "5", "5", 5),
     ("drain_seconds", "2.5", "2.5", "2.5", 2.5),
     ("drain_seconds", "2", "2", "2", 2.0),
+    ("status_interval_seconds", "0.2", "0.2", "0.2", 0.2),
+    ("status_interval_seconds", "0", "0", "0", 0.0),
     ("window_seconds", "1.5", "1.5", "1.5", 1.5),
     ("rejection", "no", "false", False, False),
     ("rejection", "ON", "true", True, True),
@@ -151,6 +161,14 @@ ERRORS: list[tuple[str, str, str]] = [
     ("file", "top_k = 2.5", r"expected an integer"),
     ("env", "drain_seconds=-1", r"drain_seconds .* >= 0"),
     ("env", "drain_seconds=nan", r"drain_seconds"),
+    ("env", "status_interval_seconds=-1", r"status_interval_seconds .* >= 0, got -1\.0"),
+    (
+        "file",
+        "status_interval_seconds = -0.5",
+        r"status_interval_seconds .*: expected a number >= 0",
+    ),
+    ("flag", "status_interval_seconds=inf", r"status_interval_seconds"),
+    ("file", 'status_interval_seconds = "5"', r"status_interval_seconds .*: expected a number"),
     ("file", "window_seconds = 0", r"window_seconds .* > 0"),
     ("env", "rejection=maybe", r"rejection .*: expected true/false"),
     ("file", 'rejection = "yes"', r"rejection .*: expected true or false"),

@@ -595,6 +595,106 @@ def test_an_exception_in_a_batch_is_counted_and_survived(
         assert {p["stream"] for p in sub.motion} == {"after"}
 
 
+# ------------------------------------------------------------- status heartbeats
+
+
+def test_a_late_subscriber_learns_the_state_from_a_heartbeat(
+    tiny_bundle: Path, context: zmq.Context[Any]
+) -> None:
+    config = make_config(tiny_bundle, http_bind="", status_interval_seconds=0.2)
+    with serving(config, context=context) as server:
+        # Connected only after start() published ready: that message is gone for it.
+        sub = Subscriber.connect(context, str(server.publish_endpoint))
+        sub.collect(lambda: bool(sub.statuses), timeout=WAIT, what="a status heartbeat")
+        beat = sub.statuses[0]
+        assert beat["heartbeat"] is True
+        assert beat["state"] == "ready"
+        assert beat["session"] == server.session
+        assert beat["model"] == server.model.info()
+        assert 0 < beat["uptime_seconds"] < WAIT + 5
+        # Periodic: more follow, uptime grows, and each counts as a published status.
+        sub.collect(lambda: len(sub.statuses) >= 3, timeout=WAIT, what="more heartbeats")
+        uptimes = [s["uptime_seconds"] for s in sub.statuses[:3]]
+        assert uptimes == sorted(uptimes)
+        assert uptimes[2] - uptimes[0] >= 0.3  # two intervals of 0.2 s, less the poll
+        # starting + ready + at least the three received
+        assert metric(server, "motiond_published_total", kind="status") >= 5
+    assert all(s["heartbeat"] for s in sub.statuses if s["state"] != "stopping")
+    sub.sock.close()
+
+
+def test_heartbeats_say_reloading_while_a_reload_runs(
+    tiny_bundle: Path, context: zmq.Context[Any]
+) -> None:
+    config = make_config(tiny_bundle, http_bind="", status_interval_seconds=0.05)
+    with serving(config, context=context) as server:
+        sub = Subscriber.connect(context, str(server.publish_endpoint))
+        sub.collect(lambda: bool(sub.statuses), what="a first heartbeat")
+        release = threading.Event()
+        real = server._reload_work
+
+        def slow_reload() -> None:
+            release.wait(WAIT)
+            real()
+
+        server._reload_work = slow_reload  # type: ignore[method-assign]
+        server.reload()
+        try:
+            sub.collect(
+                lambda: any(s["state"] == "reloading" and s.get("heartbeat") for s in sub.statuses),
+                what="a heartbeat during the reload",
+            )
+        finally:
+            release.set()
+        sub.collect(
+            lambda: any(s.get("reload") == "ok" for s in sub.statuses), what="the reload's ready"
+        )
+        n = len(sub.statuses)
+        sub.collect(lambda: len(sub.statuses) > n, what="a heartbeat after the reload")
+        assert sub.statuses[-1]["state"] == "ready"
+        assert sub.statuses[-1]["heartbeat"] is True
+    sub.sock.close()
+
+
+def test_status_interval_zero_sends_no_heartbeat(
+    tiny_bundle: Path, context: zmq.Context[Any]
+) -> None:
+    config = make_config(tiny_bundle, http_bind="", status_interval_seconds=0)
+    with serving(config, context=context) as server:
+        sub = Subscriber.connect(context, str(server.publish_endpoint))
+        push = pusher(context, server.ingest_endpoints[0])
+        wait_subscribed(server, push, sub)  # the subscription works, and is emptied
+        deadline = time.monotonic() + 1.0  # five intervals of the test above
+        while time.monotonic() < deadline:
+            sub.receive(0.1)
+        assert sub.statuses == []
+        assert metric(server, "motiond_published_total", kind="status") == 2  # starting, ready
+        push.close()
+    sub.sock.close()
+
+
+def test_no_heartbeat_after_stopping(tiny_bundle: Path, context: zmq.Context[Any]) -> None:
+    config = make_config(tiny_bundle, http_bind="", status_interval_seconds=0.05)
+    server = Server(config, context=context)
+    server.start()
+    sub = Subscriber.connect(context, str(server.publish_endpoint))
+    thread = threading.Thread(target=server.run, name="test-server", daemon=True)
+    try:
+        thread.start()
+        sub.collect(lambda: len(sub.statuses) >= 2, what="heartbeats")
+        server.stop()
+        thread.join(WAIT)
+        assert not thread.is_alive()
+        sub.quiet()
+        states = [s["state"] for s in sub.statuses]
+        assert "stopping" in states
+        assert states[states.index("stopping") + 1 :] == []
+    finally:
+        server.stop()
+        thread.join(WAIT)
+        sub.sock.close()
+
+
 # ------------------------------------------------------------------------ (f) CURVE
 
 

@@ -176,3 +176,49 @@ def test_a_malformed_v1_prediction_is_skipped(xpub, json_lines: bool) -> None:
     assert len(out.splitlines()) == 1
     assert "seq" in out
     assert err.count("skipped a message") == stats.undecodable
+
+
+@pytest.mark.parametrize("json_lines", [False, True])
+def test_heartbeats_print_in_text_only_when_they_tell_something_new(xpub, json_lines: bool) -> None:
+    sock, address = xpub
+    thread, result = start_watch(address, count=1, json_lines=json_lines)
+    wait_for_subscriptions(sock, 2)
+
+    def beat(state: str, session: str = "s-1") -> list[bytes]:
+        extra = {"heartbeat": True, "uptime_seconds": 1.5}
+        return encode_status(state, session=session, model=MODEL, extra=extra)
+
+    for parts in (
+        beat("ready"),  # a late watch: the first state heard of s-1
+        beat("ready"),
+        beat("ready"),
+        beat("reloading"),  # the reloading change itself was missed
+        beat("reloading"),
+        encode_status("ready", session="s-1", model=MODEL, extra={"reload": "ok"}),
+        beat("ready"),
+        beat("ready", session="s-2"),  # another daemon run
+        prediction("s1", 0),
+    ):
+        sock.send_multipart(parts)
+    stats, out, err = finish(thread, result)
+    assert stats.statuses == 8
+    if json_lines:
+        statuses = [json.loads(line) for line in out.splitlines()][:-1]
+        assert [(s["kind"], s["state"], s.get("heartbeat")) for s in statuses] == [
+            ("status", "ready", True),
+            ("status", "ready", True),
+            ("status", "ready", True),
+            ("status", "reloading", True),
+            ("status", "reloading", True),
+            ("status", "ready", None),
+            ("status", "ready", True),
+            ("status", "ready", True),
+        ]
+        assert statuses[0]["uptime_seconds"] == 1.5
+    else:
+        assert [line for line in err.splitlines() if "daemon" in line] == [
+            "watch: daemon s-1 ready (model cmu9 3)",
+            "watch: daemon s-1 reloading (model cmu9 3)",
+            "watch: daemon s-1 ready (model cmu9 3)",
+            "watch: daemon s-2 ready (model cmu9 3)",
+        ]
