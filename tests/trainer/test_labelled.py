@@ -96,3 +96,8 @@ def test_a_listed_file_is_read_at_its_tables_rate(tmp_path: Path, cmu_dir: Path)
     at_60 = item.load()
     assert (at_120.frame_rate, at_60.frame_rate) == (120.0, 60.0)
     np.testing.assert_array_equal(at_60.frames, at_120.frames)
+
+
+def test_no_folder_and_no_table_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="no data folder: give --data DIR, or --labels TSV"):
+        find_labelled(None, None)
