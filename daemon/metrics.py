@@ -177,6 +177,18 @@ class DaemonMetrics:
             ["kind"],
             registry=registry,
         )
+        self.ingest_disconnects = Counter(
+            "motiond_ingest_disconnects_total",
+            "Ingest connections closed after their handshake: by the producer, or by libzmq "
+            "because a message exceeded max_message_bytes.",
+            registry=registry,
+        )
+        self.ingest_connections = Gauge(
+            "motiond_ingest_connections",
+            "Ingest connections open (producers connected to the PULL socket, producers the "
+            "SUB socket is connected to).",
+            registry=registry,
+        )
         self.published = Counter(
             "motiond_published_total",
             "Messages published, by kind (motion, error, status).",
@@ -309,6 +321,10 @@ class DaemonMetrics:
         self.curve_handshake_failures.labels(
             self._check(kind, HANDSHAKE_KINDS, "handshake failure kind")
         ).inc(count)
+
+    def ingest_disconnected(self, count: int = 1) -> None:
+        """Count ingest connections that closed after their handshake."""
+        self.ingest_disconnects.inc(count)
 
     def published_messages(self, kind: str, count: int = 1) -> None:
         """Count messages published on the PUB socket under ``kind``."""

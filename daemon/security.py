@@ -7,7 +7,7 @@ authenticator anyone who knows the server's public key could connect, so
 :func:`start_authenticator` must run before the sockets bind.
 
 Failed handshakes are counted with libzmq socket monitors
-(:class:`HandshakeMonitor`), not in the authenticator: the authenticator only
+(:class:`~motiond.daemon.monitor.SocketMonitor`), not in the authenticator: the authenticator only
 sees clients whose CURVE handshake got as far as asking it (refused keys,
 ``auth``), while the monitor also sees peers that use the wrong server key or
 no CURVE at all (``protocol``). Operators' setup is in ``docs/security.md``.
@@ -20,26 +20,18 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
 
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
-from zmq.utils.monitor import parse_monitor_message
 
-from motiond.daemon.metrics import DaemonMetrics
 from motiond.errors import ConfigError
 
 __all__ = [
-    "HANDSHAKE_EVENTS",
     "CurveClient",
-    "HandshakeMonitor",
     "apply_client",
     "apply_server",
     "load_client_keys",
@@ -52,12 +44,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Monitor events of a failed handshake, and the metric ``kind`` of each.
-HANDSHAKE_EVENTS: Final[dict[int, str]] = {
-    zmq.EVENT_HANDSHAKE_FAILED_AUTH: "auth",
-    zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "protocol",
-    zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "other",
-}
 _KEY_HELP = "docs/security.md shows how to create certificates with zmq.auth.create_certificates"
 
 
@@ -245,125 +231,3 @@ def apply_client(
     socket.curve_serverkey = server_public
     socket.curve_publickey = client_public
     socket.curve_secretkey = client_secret
-
-
-class HandshakeMonitor:
-    """Count failed CURVE handshakes of server sockets into the metrics.
-
-    Each watched socket gets a libzmq monitor (an inproc PAIR socket) that
-    reports only the three handshake-failure events. Drain the monitors
-    either from the server loop (:attr:`sockets` in its poller, then
-    :meth:`drain`) or in a background thread (:meth:`start`), not both.
-
-    Parameters
-    ----------
-    metrics : DaemonMetrics or None
-        Where ``motiond_curve_handshake_failures_total{kind}`` is counted.
-    on_failure : callable (kind, endpoint) -> None, optional
-        Called for every failure (tests, logging).
-    """
-
-    def __init__(
-        self,
-        metrics: DaemonMetrics | None = None,
-        on_failure: Callable[[str, str], None] | None = None,
-    ) -> None:
-        self.metrics = metrics
-        self.on_failure = on_failure
-        self.failures = 0
-        self._watched: list[zmq.Socket[bytes]] = []
-        self.sockets: list[zmq.Socket[bytes]] = []
-        self._poller = zmq.Poller()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._last_log: dict[str, float] = {}
-
-    def watch(self, socket: zmq.Socket[bytes]) -> zmq.Socket[bytes]:
-        """Monitor ``socket``; call from the thread that owns it, before :meth:`start`.
-
-        Returns the monitor PAIR socket.
-        """
-        if self._thread is not None:
-            raise RuntimeError("watch() sockets before start(): the thread owns the monitors")
-        events = 0
-        for event in HANDSHAKE_EVENTS:
-            events |= event
-        monitor = socket.get_monitor_socket(events)
-        monitor.linger = 0
-        self._watched.append(socket)
-        self.sockets.append(monitor)
-        self._poller.register(monitor, zmq.POLLIN)
-        return monitor
-
-    def drain(self, timeout_ms: int = 0) -> int:
-        """Handle the pending events (waiting at most ``timeout_ms``); returns how many failed."""
-        counted = 0
-        for monitor, _ in self._poller.poll(timeout_ms):
-            while True:
-                try:
-                    parts = monitor.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                event = parse_monitor_message(parts)
-                kind = HANDSHAKE_EVENTS.get(event["event"])
-                if kind is None:  # MONITOR_STOPPED when the socket closes
-                    continue
-                counted += 1
-                self._failed(kind, event["endpoint"].decode(errors="replace"))
-        return counted
-
-    def _failed(self, kind: str, endpoint: str) -> None:
-        self.failures += 1
-        if self.metrics is not None:
-            self.metrics.handshake_failed(kind)
-        if self.on_failure is not None:
-            self.on_failure(kind, endpoint)
-        # A refused client retries every reconnect interval: log each kind at
-        # most once a minute, the counter has the rate.
-        now = time.monotonic()
-        if now - self._last_log.get(kind, -1e9) >= 60.0:
-            self._last_log[kind] = now
-            log.warning(
-                "CURVE handshake failed on %s (%s): %s",
-                endpoint,
-                kind,
-                "client key not in curve_allow_dir"
-                if kind == "auth"
-                else "peer does not use CURVE with this server's public key",
-            )
-
-    def start(self) -> None:
-        """Drain the monitors in a daemon thread until :meth:`stop`."""
-        if self._thread is not None:
-            return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="motiond-curve-monitor", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.drain(timeout_ms=100)
-            except zmq.ZMQError as err:
-                if err.errno == zmq.ETERM:
-                    return
-                raise
-
-    def stop(self, timeout: float = 2.0) -> None:
-        """Stop the background thread (bounded by ``timeout`` seconds)."""
-        thread, self._thread = self._thread, None
-        if thread is not None:
-            self._stop.set()
-            thread.join(timeout)
-
-    def close(self) -> None:
-        """Stop, then detach the monitors; call from the sockets' thread, before closing them."""
-        self.stop()
-        for socket in self._watched:
-            if not socket.closed:
-                socket.disable_monitor()
-        for monitor in self.sockets:
-            self._poller.unregister(monitor)
-            monitor.close(linger=0)
-        self._watched.clear()
-        self.sockets.clear()

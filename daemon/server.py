@@ -68,6 +68,7 @@ from motiond.daemon.http import HealthServer
 from motiond.daemon.intake import Batch, Intake
 from motiond.daemon.logs import ThrottledLog, configure_logging
 from motiond.daemon.metrics import DaemonMetrics
+from motiond.daemon.monitor import SocketMonitor
 from motiond.daemon.notify import notify, reloading_states, watchdog_interval
 from motiond.daemon.pipeline import BatchStats, Pipeline
 from motiond.daemon.protocol import (
@@ -81,7 +82,6 @@ from motiond.daemon.protocol import (
     reject_non_finite,
 )
 from motiond.daemon.security import (
-    HandshakeMonitor,
     apply_server,
     load_server_keys,
     reload_allow_list,
@@ -160,7 +160,7 @@ class Server:
         # The ingest sockets alone: the drain must not wake for handshake events.
         self._ingest_poller = zmq.Poller()
         self._auth: Any = None
-        self._monitor: HandshakeMonitor | None = None
+        self._monitor: SocketMonitor | None = None
         self._errors = ThrottledLog(log)
         self._watchdog = watchdog_interval()
         self._next_watchdog = 0.0
@@ -243,12 +243,14 @@ class Server:
         if self.health is not None:
             self.health.beat()
 
+        # Before any socket: libzmq reports ingest disconnects (a message over
+        # max_message_bytes closes its sender's connection) and failed handshakes there only.
+        self._monitor = SocketMonitor(self.metrics, max_message_bytes=config.max_message_bytes)
         keys = None
         if config.curve:
             keys = load_server_keys(config.curve_secret_key)
             # Before any bind: without the authenticator any client would be let in.
             self._auth = start_authenticator(self.context, config.curve_allow_dir)
-            self._monitor = HandshakeMonitor(self.metrics)
 
         pub = self._pub = self._socket(zmq.PUB, keys)
         pub.sndhwm = config.sndhwm
@@ -309,7 +311,7 @@ class Server:
         if keys is not None:
             apply_server(sock, *keys)
         if self._monitor is not None:
-            self._monitor.watch(sock)
+            self._monitor.watch(sock, handshakes=keys is not None, connections=kind != zmq.PUB)
         return sock
 
     def _ingest_options(self, sock: zmq.Socket[bytes]) -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
@@ -28,6 +31,8 @@ TYPES = {
     "motiond_model": "info",
     "motiond_reloads": "counter",
     "motiond_curve_handshake_failures": "counter",
+    "motiond_ingest_disconnects": "counter",
+    "motiond_ingest_connections": "gauge",
     "motiond_published": "counter",
 }
 
@@ -149,3 +154,15 @@ def test_registries_are_independent() -> None:
     a, b = DaemonMetrics(CollectorRegistry()), DaemonMetrics(CollectorRegistry())
     a.refused_stream()
     assert samples(b)[("motiond_streams_refused_total", ())] == 0
+
+
+def test_docs_table_lists_every_metric(metrics: DaemonMetrics) -> None:
+    """docs/metrics.md has one row per metric, under its exposed name and type."""
+    text = (Path(__file__).parents[2] / "docs" / "metrics.md").read_text()
+    rows = dict(re.findall(r"^\| `(motiond_\w+)` \| ([a-z ()]+?) \|", text, flags=re.M))
+    suffix = {"counter": "_total", "info": "_info"}
+    expected = {
+        name + suffix.get(kind, ""): "gauge (info)" if kind == "info" else kind
+        for name, kind in TYPES.items()
+    }
+    assert rows == expected

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import shutil
 import time
 from collections.abc import Iterator
@@ -14,8 +15,8 @@ import zmq.auth
 from prometheus_client import CollectorRegistry
 
 from motiond.daemon.metrics import DaemonMetrics
+from motiond.daemon.monitor import SocketMonitor
 from motiond.daemon.security import (
-    HandshakeMonitor,
     apply_client,
     apply_server,
     load_client_keys,
@@ -54,9 +55,9 @@ class Server:
         self.socket = ctx.socket(kind)
         self.socket.linger = 0
         apply_server(self.socket, self.public, secret)
+        self.monitor = SocketMonitor(self.metrics)
+        self.monitor.watch(self.socket, connections=kind == zmq.PULL)
         self.port = self.socket.bind_to_random_port("tcp://127.0.0.1")
-        self.monitor = HandshakeMonitor(self.metrics)
-        self.monitor.watch(self.socket)
 
     def failures(self, kind: str) -> float:
         value = self.registry.get_sample_value(
@@ -129,6 +130,34 @@ def test_protocol_failures_are_counted(context, certs, server, case) -> None:
     assert server.wait_for_failure("protocol")
     assert not server.socket.poll(100)
     push.close()
+
+
+def test_a_retrying_client_floods_neither_log_nor_metrics(context, certs, server, caplog) -> None:
+    """A client with the wrong server key reconnects every 100 ms (libzmq's default).
+
+    Each attempt counts, under one series; the log says it once (then once a
+    minute); a failed handshake is no ingest disconnect.
+    """
+    caplog.set_level(logging.INFO, logger="motiond.daemon.monitor")
+    push = client(context, server, certs["alice"], server_key=zmq.curve_keypair()[0])
+    push.send(b"x", zmq.NOBLOCK)
+    deadline = time.monotonic() + 1.5
+    while time.monotonic() < deadline:
+        server.monitor.drain(timeout_ms=50)
+    push.close()
+    # About 7 a second were measured; 4 in 1.5 s leaves room for a loaded machine.
+    assert server.failures("protocol") >= 4
+    series = server.registry.collect()
+    handshake = next(m for m in series if m.name == "motiond_curve_handshake_failures")
+    assert {s.labels["kind"] for s in handshake.samples if s.name.endswith("_total")} == {
+        "auth", "protocol", "other"
+    }  # fmt: skip
+    lines = [r for r in caplog.records if getattr(r, "event", None) == "handshake_failed"]
+    assert len(lines) == 1, [r.getMessage() for r in lines]
+    assert "(protocol)" in lines[0].getMessage()
+    assert f"tcp://127.0.0.1:{server.port}" in lines[0].getMessage()
+    assert server.monitor.disconnects == 0
+    assert server.registry.get_sample_value("motiond_ingest_disconnects_total") == 0
 
 
 def test_publish_socket_reaches_only_allowed_subscribers(context, certs) -> None:
