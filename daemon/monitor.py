@@ -11,7 +11,10 @@ log lines:
   same event as a producer closing its socket. Every ingest connection that
   closes after its handshake counts in ``motiond_ingest_disconnects_total``,
   ``motiond_ingest_connections`` holds the open ones, and a log line (at most
-  one per :data:`~motiond.daemon.logs.LOG_INTERVAL`) names the peer.
+  one per :data:`~motiond.daemon.logs.LOG_INTERVAL`) names the peer. A
+  connecting socket (``ingest_connect``) is not reconnected by libzmq after
+  that protocol error, as it is after a producer that went away:
+  :meth:`SocketMonitor.revive` connects it again.
 - **failed CURVE handshakes** (all CURVE server sockets), counted in
   ``motiond_curve_handshake_failures_total{kind}``: the ZAP authenticator
   sees only clients that got as far as presenting a key (``auth``), the
@@ -28,6 +31,7 @@ before its accept event was handled has no name (``unknown peer``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket as pysocket
@@ -43,7 +47,7 @@ from zmq.utils.monitor import parse_monitor_message
 from motiond.daemon.logs import LOG_INTERVAL, ThrottledLog
 from motiond.daemon.metrics import DaemonMetrics
 
-__all__ = ["HANDSHAKE_EVENTS", "HANDSHAKE_LOG_INTERVAL", "SocketMonitor"]
+__all__ = ["HANDSHAKE_EVENTS", "HANDSHAKE_LOG_INTERVAL", "REVIVE_AFTER", "SocketMonitor"]
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +59,11 @@ HANDSHAKE_EVENTS: Final[dict[int, str]] = {
 }
 #: Seconds between two log lines about failed handshakes of one kind.
 HANDSHAKE_LOG_INTERVAL: Final = 60.0
-_CONNECTION_EVENTS: Final = zmq.EVENT_ACCEPTED | zmq.EVENT_CONNECTED | zmq.EVENT_DISCONNECTED
+#: Seconds after which a connection libzmq does not retry is connected again.
+REVIVE_AFTER: Final = 1.0
+_CONNECTION_EVENTS: Final = (
+    zmq.EVENT_ACCEPTED | zmq.EVENT_CONNECTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_CONNECT_RETRIED
+)
 _HANDSHAKE_MASK: Final = (
     zmq.EVENT_HANDSHAKE_FAILED_AUTH
     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
@@ -75,8 +83,10 @@ class _Watched:
     socket: zmq.Socket[bytes]
     handshakes: bool  # count failed handshakes (a CURVE server)
     connections: bool  # count and log connections (an ingest socket)
-    #: Open connections: file descriptor -> (peer, opened at).
-    open: dict[int, tuple[str, float]]
+    #: Open connections: file descriptor -> (peer, opened at, whether this side connected).
+    open: dict[int, tuple[str, float, bool]]
+    #: Endpoints this side connected to that closed with no retry yet: endpoint -> when.
+    stranded: dict[str, float]
     #: The last event was a failed handshake: the disconnect that follows closes it.
     after_failure: bool = False
 
@@ -159,7 +169,7 @@ class SocketMonitor:
         events = _HANDSHAKE_MASK | (_CONNECTION_EVENTS if connections else 0)
         monitor = socket.get_monitor_socket(events)
         monitor.linger = 0
-        self._watched[monitor] = _Watched(socket, handshakes, connections, {})
+        self._watched[monitor] = _Watched(socket, handshakes, connections, {}, {})
         self.sockets.append(monitor)
         self._poller.register(monitor, zmq.POLLIN)
         return monitor
@@ -196,15 +206,51 @@ class SocketMonitor:
                         e["event"] == zmq.EVENT_DISCONNECTED and int(e["value"]) == fd
                         for e in events[i + 1 :]
                     )
-                    self._opened(watched, fd, None if closed else _peer_of(fd))
+                    self._opened(watched, fd, None if closed else _peer_of(fd), False)
                 elif kind == zmq.EVENT_CONNECTED:
-                    self._opened(watched, fd, endpoint)  # a connect side names its peer
+                    watched.stranded.pop(endpoint, None)
+                    self._opened(watched, fd, endpoint, True)  # a connect side names its peer
+                elif kind == zmq.EVENT_CONNECT_RETRIED:
+                    watched.stranded.pop(endpoint, None)  # libzmq tries again itself
                 elif kind == zmq.EVENT_DISCONNECTED:
                     counted += self._closed(watched, fd, endpoint, after_failure)
         return counted
 
-    def _opened(self, watched: _Watched, fd: int, peer: str | None) -> None:
-        watched.open[fd] = (peer or "unknown peer", time.monotonic())
+    def revive(self) -> list[str]:
+        """Connect again what libzmq gave up on; returns those endpoints.
+
+        libzmq retries a connection whose peer went away (``EVENT_CONNECT_RETRIED``
+        follows the disconnect), but not one it closed for a protocol error, such
+        as a message over ``max_message_bytes``: without this, a producer that
+        sent one oversized message would be cut off until the daemon restarts.
+        Call it now and then from the thread that owns the sockets (the server
+        loop does, every second).
+        """
+        now = time.monotonic()
+        revived = []
+        for watched in self._watched.values():
+            for endpoint, since in list(watched.stranded.items()):
+                if now - since < REVIVE_AFTER:
+                    continue
+                del watched.stranded[endpoint]
+                with contextlib.suppress(zmq.ZMQError):  # libzmq may have forgotten it
+                    watched.socket.disconnect(endpoint)
+                try:
+                    watched.socket.connect(endpoint)
+                except zmq.ZMQError as err:
+                    log.error("cannot connect %s again: %s", endpoint, err)
+                    continue
+                revived.append(endpoint)
+                log.warning(
+                    "connected to %s again: libzmq closed the connection for a protocol "
+                    "error (a message over max_message_bytes?) and would not retry it",
+                    endpoint,
+                    extra={"event": "ingest_reconnected", "endpoint": endpoint},
+                )
+        return revived
+
+    def _opened(self, watched: _Watched, fd: int, peer: str | None, connecting: bool) -> None:
+        watched.open[fd] = (peer or "unknown peer", time.monotonic(), connecting)
         if self.metrics is not None:
             self.metrics.ingest_connections.inc()
 
@@ -215,8 +261,11 @@ class SocketMonitor:
         if self.metrics is not None:
             self.metrics.ingest_connections.dec()
         if after_failure:
-            return 0  # a failed handshake, counted as such
-        peer, since = opened
+            return 0  # a failed handshake, counted as such (and not retried by design)
+        peer, since, connecting = opened
+        if connecting:
+            # Retried by libzmq unless it closed it for a protocol error: see revive().
+            watched.stranded[endpoint] = time.monotonic()
         self.disconnects += 1
         if self.metrics is not None:
             self.metrics.ingest_disconnected()

@@ -370,6 +370,8 @@ class Server:
             now = self.clock()
             if now >= next_evict:
                 self._evict(now)
+                if self._monitor is not None:
+                    self._monitor.revive()
                 next_evict = now + EVICT_INTERVAL
             if now >= next_heartbeat and not self._stop.is_set():
                 self._heartbeat(now)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,20 +70,28 @@ def test_an_oversized_message_counts_a_disconnect_naming_its_peer(
         push.close(linger=0)
 
 
-def test_an_oversized_message_from_a_publisher_is_counted(
-    tiny_bundle: Path, context: zmq.Context[Any], bind: Any
+def test_a_publisher_that_sent_an_oversized_message_is_connected_again(
+    tiny_bundle: Path, bind: Any, caplog: pytest.LogCaptureFixture
 ) -> None:
+    caplog.set_level(logging.INFO, logger="motiond.daemon.monitor")
     pub, endpoint = bind(zmq.PUB)
     config = make_config(
         tiny_bundle, max_message_bytes=LIMIT, ingest_bind="", ingest_connect=[endpoint]
     )
     with serving(config) as server:
-        # PUB drops until the daemon's subscription arrived: send probes until one counts.
-        def probe_received() -> bool:
-            pub.send(PROBE)
-            return metric(server, "motiond_messages_received_total") >= 1
 
-        wait_for(probe_received, what="the subscription")
+        def received() -> float:
+            return metric(server, "motiond_messages_received_total")
+
+        def probe_until_received(before: float) -> Callable[[], bool]:
+            # PUB drops while nobody is subscribed: send until one arrives.
+            def probe() -> bool:
+                pub.send(PROBE)
+                return received() > before
+
+            return probe
+
+        wait_for(probe_until_received(0), what="the subscription")
         assert metric(server, "motiond_ingest_connections") == 1
         pub.send(b"\x00" * (LIMIT + 1))
         wait_for(
@@ -90,6 +99,11 @@ def test_an_oversized_message_from_a_publisher_is_counted(
             what="the disconnect of the oversized message",
         )
         assert metric(server, "motiond_ingest_connections") == 0
+        # libzmq does not connect again after this protocol error; the daemon does.
+        wait_for(probe_until_received(received()), what="a message after the reconnect")
+        assert metric(server, "motiond_ingest_connections") == 1
+        lines = [r for r in caplog.records if getattr(r, "event", None) == "ingest_reconnected"]
+        assert [r.endpoint for r in lines] == [endpoint]  # type: ignore[attr-defined]
 
 
 def test_producers_that_come_and_go_are_counted_once_each(
