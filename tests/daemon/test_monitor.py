@@ -19,6 +19,11 @@ pytestmark = pytest.mark.data
 LIMIT = 1024  # max_message_bytes of these tests
 
 
+def connection_log(caplog: pytest.LogCaptureFixture) -> list[str]:
+    """The monitor's log lines, for the message of a failed assertion."""
+    return [r.getMessage() for r in caplog.records if r.name == "motiond.daemon.monitor"]
+
+
 def local_address(monitor: zmq.Socket[Any]) -> str:
     """``host:port`` of the client's side of its connection, from its own monitor."""
     assert monitor.poll(int(WAIT * 1000)), "the client did not connect"
@@ -44,7 +49,7 @@ def test_an_oversized_message_counts_a_disconnect_naming_its_peer(
         # One message received first: the daemon has seen the connection open.
         push.send(PROBE)
         wait_for(lambda: metric(server, "motiond_messages_received_total") == 1, what="the probe")
-        assert metric(server, "motiond_ingest_connections") == 1
+        assert metric(server, "motiond_ingest_connections") == 1, connection_log(caplog)
         assert metric(server, "motiond_ingest_disconnects_total") == 0
 
         push.send(b"\x00" * (LIMIT + 1))
@@ -65,7 +70,7 @@ def test_an_oversized_message_counts_a_disconnect_naming_its_peer(
             return metric(server, "motiond_messages_received_total") > 1
 
         wait_for(probe_received, what="a message after the reconnect")
-        assert metric(server, "motiond_ingest_connections") == 1
+        assert metric(server, "motiond_ingest_connections") == 1, connection_log(caplog)
         client.close(linger=0)
         push.close(linger=0)
 
@@ -92,16 +97,16 @@ def test_a_publisher_that_sent_an_oversized_message_is_connected_again(
             return probe
 
         wait_for(probe_until_received(0), what="the subscription")
-        assert metric(server, "motiond_ingest_connections") == 1
+        assert metric(server, "motiond_ingest_connections") == 1, connection_log(caplog)
         pub.send(b"\x00" * (LIMIT + 1))
         wait_for(
             lambda: metric(server, "motiond_ingest_disconnects_total") == 1,
             what="the disconnect of the oversized message",
         )
-        assert metric(server, "motiond_ingest_connections") == 0
+        assert metric(server, "motiond_ingest_connections") == 0, connection_log(caplog)
         # libzmq does not connect again after this protocol error; the daemon does.
         wait_for(probe_until_received(received()), what="a message after the reconnect")
-        assert metric(server, "motiond_ingest_connections") == 1
+        assert metric(server, "motiond_ingest_connections") == 1, connection_log(caplog)
         lines = [r for r in caplog.records if getattr(r, "event", None) == "ingest_reconnected"]
         assert [r.endpoint for r in lines] == [endpoint]  # type: ignore[attr-defined]
 
