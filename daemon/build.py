@@ -62,7 +62,9 @@ def smoke_test(model: Recogniser, settings: PipelineSettings) -> None:
     zeros = np.zeros((n, len(model.channels)), dtype=np.float32)
     try:
         preds, errors, _ = scratch.process([FrameBlock("smoke-test", 0, 0.0, zeros)])
-    except MotiondError as err:  # e.g. a graph that gives NaN latents
+    # A graph that gives NaN latents (a SpecError), or one onnxruntime loads but cannot
+    # run (its own exception types), or arrays of shapes that do not fit: the bundle's.
+    except Exception as err:
         raise BundleError(f"the smoke test failed: {type(err).__name__}: {err}") from err
     if errors:
         raise BundleError(f"the smoke test was rejected: {errors[0].reason}: {errors[0].detail}")
@@ -87,7 +89,15 @@ def build_pipeline(
         length than the bundle's).
     """
     model = load_recogniser(config.model, intra_op_threads=config.intra_op_threads)
-    settings = pipeline_settings(config, model)
-    pipeline = Pipeline(model, settings, clock=clock)
+    try:
+        settings = pipeline_settings(config, model)
+        pipeline = Pipeline(model, settings, clock=clock)
+    except MotiondError:
+        raise
+    except Exception as err:  # values of the bundle the loader's checks let through
+        raise BundleError(
+            f"{config.model}: the bundle loads but no pipeline can be built from it "
+            f"({type(err).__name__}: {err}); retrain it with `motiond train`"
+        ) from err
     smoke_test(model, settings)
     return pipeline

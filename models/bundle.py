@@ -30,6 +30,9 @@ import json
 import os
 import secrets
 import shutil
+import struct
+import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -219,7 +222,8 @@ def read_bundle(path: str | Path) -> Bundle:
     try:
         manifest_bytes = manifest_path.read_bytes()
         manifest = json.loads(manifest_bytes.decode("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    # RecursionError: JSON nested deeper than the interpreter's stack.
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise BundleError(f"{manifest_path}: cannot read the manifest: {exc}") from exc
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
@@ -237,10 +241,16 @@ def read_bundle(path: str | Path) -> Bundle:
     for name, entry in files.items():
         _check_name(name)
         file_path = root / name
-        if not file_path.is_file():
-            raise BundleError(f"{root}: file {name!r} listed in the manifest is missing")
+        try:
+            # is_file() raises, not returns False, for a name too long for the file system.
+            if not file_path.is_file():
+                raise BundleError(f"{root}: file {name!r} listed in the manifest is missing")
+            data = contents[name] = file_path.read_bytes()
+        except OSError as exc:
+            raise BundleError(
+                f"{root}: cannot read {name!r} listed in the manifest: {exc}"
+            ) from exc
         digest = entry.get("sha256") if isinstance(entry, dict) else None
-        data = contents[name] = file_path.read_bytes()
         actual = sha256_bytes(data)
         if digest != actual:
             raise BundleError(
@@ -266,10 +276,26 @@ def arrays_to_npz(arrays: Mapping[str, NDArray[Any]]) -> bytes:
     return buffer.getvalue()
 
 
+#: What numpy, zipfile and zlib raise for bytes that are not a well-formed archive.
+_NPZ_ERRORS = (
+    ValueError,
+    OSError,
+    EOFError,
+    KeyError,
+    NotImplementedError,
+    struct.error,
+    zipfile.BadZipFile,
+    zlib.error,
+)
+
+
 def npz_to_arrays(data: bytes, *, source: str = "<bytes>") -> dict[str, NDArray[Any]]:
     """Named arrays from ``.npz`` bytes, read without pickle."""
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        loaded = np.load(io.BytesIO(data), allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # the bytes of one .npy array
+            raise ValueError(f"it holds one {type(loaded).__name__}, not named arrays")
+        with loaded as npz:
             return {name: npz[name] for name in npz.files}
-    except (ValueError, OSError) as exc:
+    except _NPZ_ERRORS as exc:
         raise BundleError(f"{source}: not a pickle-free .npz archive: {exc}") from exc

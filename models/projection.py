@@ -89,7 +89,10 @@ def load_session(path: str | Path | bytes, *, intra_op_threads: int = 1) -> ort.
         raise BundleError(
             f"{p}: onnxruntime cannot load it as a model ({exc}); re-export it"
         ) from exc
-    meta = session.get_modelmeta().custom_metadata_map
+    try:
+        meta = session.get_modelmeta().custom_metadata_map
+    except UnicodeDecodeError as exc:  # metadata values that are not UTF-8
+        raise BundleError(f"{p}: the graph's metadata is not text ({exc}); re-export it") from exc
     fmt = meta.get(METADATA_PREFIX + "format")
     version = meta.get(METADATA_PREFIX + "format_version")
     if fmt != FORMAT_NAME or version != str(FORMAT_VERSION):

@@ -126,6 +126,20 @@ class Recogniser:
         return run_projection(self.session, features).astype(np.float64)
 
 
+#: What parsing a bundle's files can raise besides our own errors: wrong types and
+#: values (``float("inf")`` to int: OverflowError), missing keys or items, JSON
+#: nested beyond the stack (RecursionError), bytes that are not UTF-8.
+_UNUSABLE = (
+    KeyError,
+    IndexError,
+    TypeError,
+    ValueError,
+    AttributeError,
+    OverflowError,
+    RecursionError,
+)
+
+
 def _fail(root: Path, what: str, exc: Exception | None = None) -> BundleError:
     extra = f" ({exc})" if exc is not None else ""
     return BundleError(f"{root}: {what}{extra}; retrain the bundle with `motiond train`")
@@ -162,22 +176,28 @@ def recogniser_from_files(
         )
         input_rate = float(manifest["input_frame_rate"])
         q = int(manifest["latent_dims"])
-    except (MotiondError, KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+    except (MotiondError, *_UNUSABLE) as exc:
         raise _fail(
             root, "its manifest, preprocess.json or prototypes.npz is unusable", exc
         ) from exc
     session = load_session(files[PROJECTION_FILE], intra_op_threads=intra_op_threads)
-    meta = session_metadata(session)
-    spaces = tuple(str(s) for s in meta["class_order"])
-    if list(meta["feature_names"]) != list(prep.feature_names_):
+    try:
+        meta = session_metadata(session)
+        spaces = tuple(str(s) for s in meta["class_order"])
+        features = list(meta["feature_names"])
+        latent_dims = int(meta["latent_dims"])
+        width = spec.width(len(spaces), q)
+        columns = matcher.prototypes_.shape[1]
+    except (MotiondError, *_UNUSABLE) as exc:
+        raise _fail(root, "the metadata of projection.onnx is unusable", exc) from exc
+    if features != list(prep.feature_names_):
         raise _fail(root, "projection.onnx takes other features than preprocess.json emits")
-    if int(meta["latent_dims"]) != q:
-        raise _fail(root, f"projection.onnx has Q = {meta['latent_dims']}, the manifest {q}")
-    width = spec.width(len(spaces), q)
-    if matcher.prototypes_.shape[1] != width:
+    if latent_dims != q:
+        raise _fail(root, f"projection.onnx has Q = {latent_dims}, the manifest {q}")
+    if columns != width:
         raise _fail(
             root,
-            f"prototypes have {matcher.prototypes_.shape[1]} columns, the feature spec "
+            f"prototypes have {columns} columns, the feature spec "
             f"and {len(spaces)} latent spaces give {width}",
         )
     return Recogniser(
