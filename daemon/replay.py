@@ -3,8 +3,10 @@
 Stream i replays file ``i % len(files)`` over one PUSH socket connected to the
 daemon's ingest endpoint; given several endpoints (daemons sharing the
 streams), each stream goes to the one :func:`~motiond.daemon.protocol.shard_of`
-names. Each stream's first message declares its channels
-and frame rate; every message carries ``frames_per_message`` frames (the last
+names. Each stream's first message declares its channels and frame rate, and
+so does one message every :data:`REDECLARE_SECONDS` of the stream after it, so
+that a daemon that restarted (or forgot the stream) reads the stream's frames
+again within that time; every message carries ``frames_per_message`` frames (the last
 of a file may carry fewer) and the run's ``epoch``, a random id per call, so
 that a daemon starts the streams of a second replay over instead of refusing
 their sequence numbers as old. With ``rate="realtime"`` each message leaves when
@@ -35,10 +37,12 @@ from motiond.daemon.security import CurveClient, apply_client
 from motiond.errors import ConfigError, FrameError, MotiondError
 from motiond.models.motion import Motion
 
-__all__ = ["RATES", "DeliveryError", "ReplayStats", "format_stats", "replay"]
+__all__ = ["RATES", "REDECLARE_SECONDS", "DeliveryError", "ReplayStats", "format_stats", "replay"]
 
 #: Pacing modes.
 RATES: Final = ("realtime", "max")
+#: Seconds of a stream's frames between two messages that declare its channels and rate.
+REDECLARE_SECONDS: Final = 1.0
 
 
 class DeliveryError(MotiondError, TimeoutError):
@@ -92,6 +96,7 @@ class _Stream:
     pos: int = 0  # next frame of the file
     sent: int = 0  # frames sent so far (across loops): the time axis
     seq: int = 0
+    declare_at: float = 0.0  # frames sent at which the next message declares again
 
 
 def _motion(source: str | Path | Motion) -> Motion:
@@ -252,14 +257,16 @@ def replay(
                 if wait > 0:
                     time.sleep(wait)
             block = s.frames[s.pos : s.pos + frames_per_message]
-            first = s.seq == 0
+            declare = s.sent >= s.declare_at  # the first message, and one a second after
+            if declare:
+                s.declare_at = s.sent + REDECLARE_SECONDS * s.rate
             data = encode_ingest(
                 s.id,
                 s.seq,
                 wall0 + s.offset + s.sent / s.rate,
                 block,
-                channels=s.channels if first else None,
-                rate=s.rate if first else None,
+                channels=s.channels if declare else None,
+                rate=s.rate if declare else None,
                 epoch=epoch,
             )
             _send(socks[s.shard], data, endpoints[s.shard], send_timeout)

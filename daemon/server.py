@@ -622,7 +622,12 @@ class Server:
         if self._own_context:
             self.context.term()
         if self._serving:
-            log.info("stopped", extra={"event": "stopped"})
+            # What this run took in, for an operator (and a test) to reconcile with producers.
+            counts = {
+                key: int(self.registry.get_sample_value(f"motiond_{key}_total") or 0)
+                for key in ("messages_received", "frames_received")
+            }
+            log.info("stopped", extra={"event": "stopped", **counts})
 
 
 # ----------------------------------------------------------------------- main

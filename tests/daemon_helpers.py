@@ -1,14 +1,19 @@
 """Helpers of the daemon tests: configs, servers in threads, sockets, subscribers, systemd.
 
 Imported by name (``tests/`` is on the path) by ``tests/daemon/*`` and
-``tests/system/test_serve.py``. Every endpoint is ``tcp://127.0.0.1:*`` (the
-server reports what it bound), every socket has a small linger and every
-wait a timeout (:data:`WAIT`).
+``tests/system/*`` (which run ``motiond serve`` processes with :class:`Daemon`).
+Every endpoint is ``tcp://127.0.0.1:*`` (the server reports what it bound),
+every socket has a small linger and every wait a timeout (:data:`WAIT`).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import queue
 import socket
+import subprocess
+import sys
 import threading
 import time
 import urllib.error
@@ -28,7 +33,7 @@ from motiond.daemon.config import DaemonConfig, load_config
 from motiond.daemon.events import Prediction
 from motiond.daemon.pipeline import BatchStats, Pipeline
 from motiond.daemon.protocol import FrameBlock, decode_published, encode_ingest
-from motiond.daemon.replay import ReplayStats, replay
+from motiond.daemon.replay import REDECLARE_SECONDS, ReplayStats, replay
 from motiond.daemon.security import CurveClient, apply_client
 from motiond.daemon.server import Server
 from motiond.io.loader import load_motion
@@ -189,13 +194,26 @@ def wait_subscribed(server: Server, sender: zmq.Socket[Any], sub: Subscriber) ->
 
 
 def blocks_of(
-    motion: Motion, stream: str, k: int, *, frames: slice = slice(None), declare: bool = True
+    motion: Motion,
+    stream: str,
+    k: int,
+    *,
+    frames: slice = slice(None),
+    declare: bool = True,
+    every: float | None = None,
 ) -> list[FrameBlock]:
-    """The messages a producer sends for ``motion``: K frames each, all channels, t = i / rate."""
+    """The messages a producer sends for ``motion``: K frames each, all channels, t = i / rate.
+
+    The first declares channels and rate (with ``declare``), and with ``every`` also
+    the first after each ``every`` seconds of frames, as ``motiond replay`` does.
+    """
     data = motion.frames[frames].astype(np.float32)
     out = []
+    declare_at = 0.0
     for seq, i in enumerate(range(0, len(data), k)):
-        first = declare and seq == 0
+        first = declare and (seq == 0 or (every is not None and i >= declare_at))
+        if first and every is not None:
+            declare_at = i + every * motion.frame_rate
         out.append(
             FrameBlock(
                 stream,
@@ -219,7 +237,9 @@ def replay_as_fast_as_taken(
     blocks = [
         b
         for i in range(streams)
-        for b in blocks_of(load_motion(paths[i % len(paths)]), f"replay-{i}", k)
+        for b in blocks_of(
+            load_motion(paths[i % len(paths)]), f"replay-{i}", k, every=REDECLARE_SECONDS
+        )
     ]
     return stats, blocks
 
@@ -296,3 +316,83 @@ class NotifyListener:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def subprocess_env(notify_socket: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOTIOND_")}
+    env.update(NOTIFY_SOCKET=notify_socket, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    return env
+
+
+class Daemon:
+    """``python -m motiond.cli serve`` with JSON logs read from its stderr."""
+
+    def __init__(self, bundle: Path, env: dict[str, str], *extra: str) -> None:
+        args = [
+            sys.executable,
+            "-m",
+            "motiond.cli",
+            "serve",
+            "--model",
+            str(bundle),
+            "--ingest-bind",
+            "tcp://127.0.0.1:*",
+            "--publish-bind",
+            "tcp://127.0.0.1:*",
+            "--http-bind",
+            "127.0.0.1:0",
+            "--linger-ms",
+            "200",
+            "--drain-seconds",
+            "1",
+            "--log-format",
+            "json",
+            *extra,
+        ]
+        self.proc = subprocess.Popen(
+            args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            text=True, env=env,
+        )  # fmt: skip
+        self.lines: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.log: list[dict[str, Any]] = []
+        threading.Thread(target=self._read, daemon=True).start()
+        self.ready = self.wait_log("ready", timeout=30)
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            try:
+                record = json.loads(line)
+            except ValueError:
+                record = {"message": line.rstrip()}
+            self.log.append(record)
+            self.lines.put(record)
+
+    def wait_log(self, event: str, timeout: float = WAIT) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or (self.proc.poll() is not None and self.lines.empty()):
+                raise AssertionError(f"no {event!r} log line; log: {self.log[-5:]}")
+            try:
+                record = self.lines.get(timeout=min(left, 0.2))
+            except queue.Empty:
+                continue
+            if record.get("event") == event:
+                return record
+
+    def signal(self, signum: int) -> None:
+        self.proc.send_signal(signum)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(WAIT)
+
+    def rss_kib(self) -> int:
+        """The process's resident memory (``VmRSS`` of ``/proc/PID/status``), in KiB."""
+        with open(f"/proc/{self.proc.pid}/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+        raise AssertionError(f"no VmRSS for process {self.proc.pid}")

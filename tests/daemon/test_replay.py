@@ -75,10 +75,16 @@ def test_replays_a_cmu_file_as_three_streams(cmu_dir, pull) -> None:
     expected = motion.frames.astype(np.float32)
     for stream_blocks in streams.values():
         assert [b.seq for b in stream_blocks] == list(range(len(stream_blocks)))
-        first, rest = stream_blocks[0], stream_blocks[1:]
-        assert first.channels == motion.channels
-        assert first.rate == 120.0
-        assert all(b.channels is None and b.rate is None for b in rest)
+        # The first message declares, and the first after each further second (120 frames).
+        declaring = [b.seq for b in stream_blocks if b.channels is not None]
+        assert declaring == [0, 8, 16]  # frames 0, 128, 256
+        for b in stream_blocks:
+            if b.seq in declaring:
+                assert b.channels == motion.channels
+                assert b.rate == 120.0
+            else:
+                assert b.channels is None
+                assert b.rate is None
         assert all(b.n_frames == 16 for b in stream_blocks[:-1])
         np.testing.assert_array_equal(np.concatenate([b.frames for b in stream_blocks]), expected)
         # t is each message's first frame time on the file's 120 Hz clock.

@@ -7,9 +7,6 @@ its stderr and a datagram socket as ``$NOTIFY_SOCKET``; endpoints are
 
 from __future__ import annotations
 
-import json
-import os
-import queue
 import shutil
 import signal
 import subprocess
@@ -24,83 +21,11 @@ from typing import Any
 
 import pytest
 import zmq
-from daemon_helpers import WAIT, NotifyListener, Subscriber, sample, scrape
+from daemon_helpers import WAIT, Daemon, NotifyListener, Subscriber, sample, scrape, subprocess_env
 
 from motiond.daemon.replay import replay
 
 pytestmark = pytest.mark.data
-
-
-def subprocess_env(notify_socket: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOTIOND_")}
-    env.update(NOTIFY_SOCKET=notify_socket, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    return env
-
-
-class Daemon:
-    """``python -m motiond.cli serve`` with JSON logs read from its stderr."""
-
-    def __init__(self, bundle: Path, env: dict[str, str], *extra: str) -> None:
-        args = [
-            sys.executable,
-            "-m",
-            "motiond.cli",
-            "serve",
-            "--model",
-            str(bundle),
-            "--ingest-bind",
-            "tcp://127.0.0.1:*",
-            "--publish-bind",
-            "tcp://127.0.0.1:*",
-            "--http-bind",
-            "127.0.0.1:0",
-            "--linger-ms",
-            "200",
-            "--drain-seconds",
-            "1",
-            "--log-format",
-            "json",
-            *extra,
-        ]
-        self.proc = subprocess.Popen(
-            args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            text=True, env=env,
-        )  # fmt: skip
-        self.lines: queue.Queue[dict[str, Any]] = queue.Queue()
-        self.log: list[dict[str, Any]] = []
-        threading.Thread(target=self._read, daemon=True).start()
-        self.ready = self.wait_log("ready", timeout=30)
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            try:
-                record = json.loads(line)
-            except ValueError:
-                record = {"message": line.rstrip()}
-            self.log.append(record)
-            self.lines.put(record)
-
-    def wait_log(self, event: str, timeout: float = WAIT) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0 or (self.proc.poll() is not None and self.lines.empty()):
-                raise AssertionError(f"no {event!r} log line; log: {self.log[-5:]}")
-            try:
-                record = self.lines.get(timeout=min(left, 0.2))
-            except queue.Empty:
-                continue
-            if record.get("event") == event:
-                return record
-
-    def signal(self, signum: int) -> None:
-        self.proc.send_signal(signum)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(WAIT)
 
 
 @contextmanager
