@@ -31,6 +31,7 @@ import os
 import secrets
 import shutil
 import struct
+import tokenize
 import zipfile
 import zlib
 from collections.abc import Mapping
@@ -276,14 +277,18 @@ def arrays_to_npz(arrays: Mapping[str, NDArray[Any]]) -> bytes:
     return buffer.getvalue()
 
 
-#: What numpy, zipfile and zlib raise for bytes that are not a well-formed archive.
+#: What numpy, zipfile and zlib raise for bytes that are not a well-formed archive
+#: (tokenize: numpy reads an old-style .npy header with it; MemoryError: a header
+#: that declares an array larger than memory).
 _NPZ_ERRORS = (
     ValueError,
     OSError,
     EOFError,
     KeyError,
+    MemoryError,
     NotImplementedError,
     struct.error,
+    tokenize.TokenError,
     zipfile.BadZipFile,
     zlib.error,
 )

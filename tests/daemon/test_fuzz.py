@@ -23,8 +23,10 @@ import itertools
 import json
 import math
 import shutil
+import struct
 import tempfile
 import uuid
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -449,9 +451,24 @@ def test_a_mutated_projection_graph_is_refused_with_a_bundle_error(
     _build(original, original.manifest, {**original.files, "projection.onnx": new}, rehash=True)
 
 
+def _npz_of_npy(header: bytes, payload: bytes = b"\0" * 24) -> bytes:
+    """An .npz archive of one .npy member with a hand-made (version 1.0) header."""
+    header = header + b" " * (118 - len(header)) + b"\n"
+    npy = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header + payload
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        archive.writestr("prototypes.npy", npy)
+    return buffer.getvalue()
+
+
 def test_bundle_files_that_cannot_be_read_are_refused(original: Original, tmp_path: Path) -> None:
     """Targeted cases the fuzzers found or might not reach: each is a BundleError."""
     deep = {**original.manifest, "features": json.loads("[" * 50 + "]" * 50)}
+    head = b"{'descr': '<f8', 'fortran_order': False, 'shape': "
+    # A string left open in the header: numpy's tokenizer raises (found by bench/fuzz.py).
+    untokenizable = _npz_of_npy(head + b"(3,), " + b"'" * 3)
+    # A header that declares 2**61 float64 values: more than any memory.
+    enormous = _npz_of_npy(head + b"(2305843009213693952,), }")
     cases: list[tuple[Any, dict[str, bytes]]] = [
         (b"[" * 100000 + b"]" * 100000, original.files),  # nesting beyond the recursion limit
         ({**original.manifest, "latent_dims": 1e308 * 10}, original.files),  # inf: no int
@@ -460,6 +477,8 @@ def test_bundle_files_that_cannot_be_read_are_refused(original: Original, tmp_pa
         ({**original.manifest, "files": {"x" * 300: {"sha256": "0"}}}, original.files),
         (original.manifest, {**original.files, "prototypes.npz": b""}),
         (original.manifest, {**original.files, "prototypes.npz": b"PK\x03\x04junk"}),
+        (original.manifest, {**original.files, "prototypes.npz": untokenizable}),
+        (original.manifest, {**original.files, "prototypes.npz": enormous}),
         (original.manifest, {**original.files, "preprocess.json": b"[]"}),
         (original.manifest, {**original.files, "preprocess.json": b"[" * 100000}),
     ]
