@@ -22,7 +22,6 @@ import io
 import itertools
 import json
 import math
-import shutil
 import struct
 import tempfile
 import uuid
@@ -327,11 +326,10 @@ def byte_mutation(draw: st.DrawFn, data: bytes) -> bytes:
     return bytes(out)
 
 
-def _build(original: Original, manifest: Any, files: dict[str, bytes], *, rehash: bool) -> None:
-    """Write a bundle (with the files' true sha256 when ``rehash``) and build a pipeline from it.
-
-    Passes when it builds or raises a MotiondError; any other exception fails the test.
-    """
+def _write_and_build(
+    original: Original, manifest: Any, files: dict[str, bytes], *, rehash: bool
+) -> Pipeline:
+    """Write a bundle (with the files' true sha256 when ``rehash``), build a pipeline from it."""
     if rehash and isinstance(manifest, dict):
         manifest = dict(manifest)
         manifest["files"] = {
@@ -343,11 +341,16 @@ def _build(original: Original, manifest: Any, files: dict[str, bytes], *, rehash
             (root / name).write_bytes(data)
         text = manifest if isinstance(manifest, bytes) else json.dumps(manifest).encode()
         (root / MANIFEST).write_bytes(text)
-        try:
-            pipeline = build_pipeline(make_config(root))
-        except MotiondError:
-            return
-        assert isinstance(pipeline, Pipeline)
+        return build_pipeline(make_config(root))
+
+
+def _build(original: Original, manifest: Any, files: dict[str, bytes], *, rehash: bool) -> None:
+    """Passes when the bundle builds or raises a MotiondError; anything else fails the test."""
+    try:
+        pipeline = _write_and_build(original, manifest, files, rehash=rehash)
+    except MotiondError:
+        return
+    assert isinstance(pipeline, Pipeline)
 
 
 FUZZ = settings(
@@ -485,24 +488,4 @@ def test_bundle_files_that_cannot_be_read_are_refused(original: Original, tmp_pa
     for manifest, files in cases:
         rehash = not isinstance(manifest, bytes) and "x" * 300 not in manifest.get("files", {})
         with pytest.raises(MotiondError):
-            _build_strict(original, manifest, files, rehash=rehash)
-
-
-def _build_strict(
-    original: Original, manifest: Any, files: dict[str, bytes], *, rehash: bool
-) -> None:
-    if rehash and isinstance(manifest, dict):
-        manifest = dict(manifest)
-        manifest["files"] = {
-            n: {"sha256": sha256_bytes(d), "bytes": len(d)} for n, d in files.items()
-        }
-    root = original.root / uuid.uuid4().hex
-    root.mkdir()
-    try:
-        for name, data in files.items():
-            (root / name).write_bytes(data)
-        text = manifest if isinstance(manifest, bytes) else json.dumps(manifest).encode()
-        (root / MANIFEST).write_bytes(text)
-        build_pipeline(make_config(root))
-    finally:
-        shutil.rmtree(root)
+            _write_and_build(original, manifest, files, rehash=rehash)

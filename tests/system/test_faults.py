@@ -133,8 +133,11 @@ def test_kill_9_and_restart_producers_and_subscribers_carry_on(
             assert errors == []  # the producer never gave up: PUSH queued and reconnected
         new = [p for p in sub.motion if p["session"] == session]
         for stream in streams:
+            # PUB drops what it publishes before the subscriber is back (on a loaded machine
+            # its first prediction or two); from the first one received, none is missing.
             seqs = [p["seq"] for p in new if p["stream"] == stream]
-            assert seqs == list(range(len(seqs)))
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+            assert seqs[0] <= 3
         got = scrape(second.ready["http_port"])
         # Until a stream re-declares its channels (once a second) the new daemon cannot read it.
         assert sample(got, "motiond_messages_rejected_total", reason="wrong_size") <= 2 * 35

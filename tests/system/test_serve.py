@@ -7,6 +7,8 @@ its stderr and a datagram socket as ``$NOTIFY_SOCKET``; endpoints are
 
 from __future__ import annotations
 
+import hashlib
+import json
 import shutil
 import signal
 import subprocess
@@ -120,9 +122,24 @@ def test_sighup_reloads_under_traffic_and_systemd_hears_it(
             n = len(sub.motion)
             sub.collect(lambda: len(sub.motion) >= n + 4, what="predictions after the failure")
             assert {p["model"]["sha256"] for p in sub.motion[n:]} == {second_sha}
+
+            # Damaged past the hash check: the manifest vouches for an archive that is none.
+            target.write_bytes(b"PK\x03\x04 not an archive")
+            manifest = json.loads((bundle / "manifest.json").read_text())
+            manifest["files"]["prototypes.npz"]["sha256"] = hashlib.sha256(
+                target.read_bytes()
+            ).hexdigest()
+            (bundle / "manifest.json").write_text(json.dumps(manifest))
+            daemon.signal(signal.SIGHUP)
+            failure = daemon.wait_log("reload_failed")
+            assert "BundleError" in failure["message"]
+            assert "prototypes.npz" in failure["message"]
+            n = len(sub.motion)
+            sub.collect(lambda: len(sub.motion) >= n + 4, what="predictions after the second")
+            assert {p["model"]["sha256"] for p in sub.motion[n:]} == {second_sha}
             got = scrape(ready["http_port"])
             assert sample(got, "motiond_reloads_total", result="ok") == 1
-            assert sample(got, "motiond_reloads_total", result="failed") == 1
+            assert sample(got, "motiond_reloads_total", result="failed") == 2
             assert sample(got, "motiond_model_info", **swapped["model"]) == 1
             assert sample(got, "motiond_internal_errors_total", stage="batch") == 0
             assert sub.errors == []  # no stream was refused after the swap
