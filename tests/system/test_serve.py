@@ -7,9 +7,8 @@ its stderr and a datagram socket as ``$NOTIFY_SOCKET``; endpoints are
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
-import queue
 import shutil
 import signal
 import subprocess
@@ -24,83 +23,11 @@ from typing import Any
 
 import pytest
 import zmq
-from daemon_helpers import WAIT, NotifyListener, Subscriber, sample, scrape
+from daemon_helpers import WAIT, Daemon, NotifyListener, Subscriber, sample, scrape, subprocess_env
 
 from motiond.daemon.replay import replay
 
 pytestmark = pytest.mark.data
-
-
-def subprocess_env(notify_socket: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MOTIOND_")}
-    env.update(NOTIFY_SOCKET=notify_socket, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    return env
-
-
-class Daemon:
-    """``python -m motiond.cli serve`` with JSON logs read from its stderr."""
-
-    def __init__(self, bundle: Path, env: dict[str, str], *extra: str) -> None:
-        args = [
-            sys.executable,
-            "-m",
-            "motiond.cli",
-            "serve",
-            "--model",
-            str(bundle),
-            "--ingest-bind",
-            "tcp://127.0.0.1:*",
-            "--publish-bind",
-            "tcp://127.0.0.1:*",
-            "--http-bind",
-            "127.0.0.1:0",
-            "--linger-ms",
-            "200",
-            "--drain-seconds",
-            "1",
-            "--log-format",
-            "json",
-            *extra,
-        ]
-        self.proc = subprocess.Popen(
-            args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            text=True, env=env,
-        )  # fmt: skip
-        self.lines: queue.Queue[dict[str, Any]] = queue.Queue()
-        self.log: list[dict[str, Any]] = []
-        threading.Thread(target=self._read, daemon=True).start()
-        self.ready = self.wait_log("ready", timeout=30)
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            try:
-                record = json.loads(line)
-            except ValueError:
-                record = {"message": line.rstrip()}
-            self.log.append(record)
-            self.lines.put(record)
-
-    def wait_log(self, event: str, timeout: float = WAIT) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0 or (self.proc.poll() is not None and self.lines.empty()):
-                raise AssertionError(f"no {event!r} log line; log: {self.log[-5:]}")
-            try:
-                record = self.lines.get(timeout=min(left, 0.2))
-            except queue.Empty:
-                continue
-            if record.get("event") == event:
-                return record
-
-    def signal(self, signum: int) -> None:
-        self.proc.send_signal(signum)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(WAIT)
 
 
 @contextmanager
@@ -195,9 +122,24 @@ def test_sighup_reloads_under_traffic_and_systemd_hears_it(
             n = len(sub.motion)
             sub.collect(lambda: len(sub.motion) >= n + 4, what="predictions after the failure")
             assert {p["model"]["sha256"] for p in sub.motion[n:]} == {second_sha}
+
+            # Damaged past the hash check: the manifest vouches for an archive that is none.
+            target.write_bytes(b"PK\x03\x04 not an archive")
+            manifest = json.loads((bundle / "manifest.json").read_text())
+            manifest["files"]["prototypes.npz"]["sha256"] = hashlib.sha256(
+                target.read_bytes()
+            ).hexdigest()
+            (bundle / "manifest.json").write_text(json.dumps(manifest))
+            daemon.signal(signal.SIGHUP)
+            failure = daemon.wait_log("reload_failed")
+            assert "BundleError" in failure["message"]
+            assert "prototypes.npz" in failure["message"]
+            n = len(sub.motion)
+            sub.collect(lambda: len(sub.motion) >= n + 4, what="predictions after the second")
+            assert {p["model"]["sha256"] for p in sub.motion[n:]} == {second_sha}
             got = scrape(ready["http_port"])
             assert sample(got, "motiond_reloads_total", result="ok") == 1
-            assert sample(got, "motiond_reloads_total", result="failed") == 1
+            assert sample(got, "motiond_reloads_total", result="failed") == 2
             assert sample(got, "motiond_model_info", **swapped["model"]) == 1
             assert sample(got, "motiond_internal_errors_total", stage="batch") == 0
             assert sub.errors == []  # no stream was refused after the swap
