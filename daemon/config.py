@@ -80,6 +80,18 @@ def _check_endpoints(values: list[str]) -> str | None:
     return None
 
 
+def _check_ingest_url(value: str) -> str | None:
+    if value == "":
+        return None
+    from motiond.daemon.kafka import parse_kafka_url
+
+    try:
+        parse_kafka_url(value, need_group=True)
+    except ConfigError as err:
+        return f"kafka://HOST:PORT/TOPIC?group=NAME, or empty ({err})"
+    return None
+
+
 def _check_http(value: str) -> str | None:
     if value == "":
         return None
@@ -157,6 +169,13 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         [],
         "endpoints of producers' PUB sockets a SUB socket connects to",
         check=_check_endpoints,
+    ),
+    Setting(
+        "ingest",
+        str,
+        "",
+        "kafka://HOST:PORT/TOPIC?group=NAME: consume a Kafka topic instead (docs/scaling.md)",
+        check=_check_ingest_url,
     ),
     Setting(
         "publish_bind",
@@ -297,6 +316,7 @@ class DaemonConfig:
     model: str
     ingest_bind: str
     ingest_connect: tuple[str, ...]
+    ingest: str
     publish_bind: str
     http_bind: str
     intra_op_threads: int
@@ -532,6 +552,8 @@ def load_config(
                 f"setting {setting.name} is required: pass {flag(setting)}, set "
                 f"{env_var(setting)}, or put {setting.name} = ... in the configuration file"
             )
+    if values["ingest"] and origin["ingest_bind"].kind == "default":
+        values["ingest_bind"] = ""  # a Kafka replica binds no PULL socket unless told to
     _check_together(values, origin)
     values["ingest_connect"] = tuple(values["ingest_connect"])
     return DaemonConfig(**values)
@@ -539,10 +561,19 @@ def load_config(
 
 def _check_together(values: Mapping[str, Any], origin: Mapping[str, _Source]) -> None:
     """Rules across settings."""
-    if not values["ingest_bind"] and not values["ingest_connect"]:
+    kafka = values["ingest"]
+    if kafka and (values["ingest_bind"] or values["ingest_connect"] or values["shard_count"] > 1):
         raise ConfigError(
-            f"no ingest: ingest_bind is empty ({origin['ingest_bind']}) and ingest_connect "
-            "lists no endpoint; set at least one of them"
+            f"ingest {kafka[:80]!r} ({origin['ingest']}) is a Kafka topic, whose partitions "
+            "share the streams among the replicas: leave ingest_bind and ingest_connect empty "
+            f"and shard_count at 1 (now {values['ingest_bind']!r} ({origin['ingest_bind']}), "
+            f"{list(values['ingest_connect'])} ({origin['ingest_connect']}), "
+            f"{values['shard_count']} ({origin['shard_count']}))"
+        )
+    if not kafka and not values["ingest_bind"] and not values["ingest_connect"]:
+        raise ConfigError(
+            f"no ingest: ingest_bind is empty ({origin['ingest_bind']}), ingest_connect "
+            "lists no endpoint and ingest names no Kafka topic; set at least one of them"
         )
     window, hop = values["window_seconds"], values["hop_seconds"]
     if window is not None and hop is not None and hop > window:

@@ -26,6 +26,7 @@ __all__ = [
     "HANDSHAKE_KINDS",
     "INFERENCE_BUCKETS",
     "INTERNAL_ERROR_STAGES",
+    "KAFKA_REBALANCE_EVENTS",
     "LATENCY_BUCKETS",
     "RELOAD_RESULTS",
     "DaemonMetrics",
@@ -53,7 +54,10 @@ INFERENCE_BUCKETS: Final = (10e-6, 25e-6, *LATENCY_BUCKETS)
 #: Frames per onnxruntime call: powers of two up to 65536.
 BATCH_FRAME_BUCKETS: Final = tuple(float(2**i) for i in range(17))
 
-EVICTION_REASONS: Final = ("ttl",)
+#: ``ttl``: idle for ``stream_ttl_seconds``; ``rebalance``: its Kafka partition moved.
+EVICTION_REASONS: Final = ("ttl", "rebalance")
+#: What a Kafka consumer-group rebalance did to this replica's partitions.
+KAFKA_REBALANCE_EVENTS: Final = ("assigned", "revoked", "lost")
 #: Where an unexpected exception was caught: handling one message, or a batch.
 INTERNAL_ERROR_STAGES: Final = ("message", "batch")
 RELOAD_RESULTS: Final = ("ok", "failed")
@@ -114,7 +118,8 @@ class DaemonMetrics:
         )
         self.stream_evictions = Counter(
             "motiond_stream_evictions_total",
-            "Streams forgotten, by reason (ttl: no message for stream_ttl_seconds).",
+            "Streams forgotten, by reason (ttl: no message for stream_ttl_seconds; "
+            "rebalance: their Kafka partition was assigned or revoked).",
             ["reason"],
             registry=registry,
         )
@@ -183,6 +188,30 @@ class DaemonMetrics:
             ["kind"],
             registry=registry,
         )
+        self.kafka_partitions = Gauge(
+            "motiond_kafka_assigned_partitions",
+            "Kafka partitions this replica consumes (ingest kafka:// only).",
+            registry=registry,
+        )
+        self.kafka_rebalances = Counter(
+            "motiond_kafka_rebalance_partitions_total",
+            "Kafka partitions assigned to, revoked from or lost by this replica, by event.",
+            ["event"],
+            registry=registry,
+        )
+        self.kafka_lag = Gauge(
+            "motiond_kafka_lag_messages",
+            "Messages in this replica's partitions not yet processed (from the client's "
+            "latest high watermarks).",
+            registry=registry,
+        )
+        self.kafka_errors = Counter(
+            "motiond_kafka_client_errors_total",
+            "Errors the Kafka client reported (brokers unreachable, topic missing, ...).",
+            registry=registry,
+        )
+        for event in KAFKA_REBALANCE_EVENTS:
+            self.kafka_rebalances.labels(event)
         for reason in REJECT_REASONS:
             self.messages_rejected.labels(reason)
             self.frames_rejected.labels(reason)
@@ -313,3 +342,21 @@ class DaemonMetrics:
     def published_messages(self, kind: str, count: int = 1) -> None:
         """Count messages published on the PUB socket under ``kind``."""
         self.published.labels(self._check(kind, PUBLISH_KINDS, "publish kind")).inc(count)
+
+    def kafka_assigned(self, count: int) -> None:
+        """Set the number of Kafka partitions this replica consumes."""
+        self.kafka_partitions.set(count)
+
+    def kafka_rebalanced(self, event: str, count: int) -> None:
+        """Count ``count`` partitions of one rebalance ``event`` (assigned, revoked, lost)."""
+        self.kafka_rebalances.labels(
+            self._check(event, KAFKA_REBALANCE_EVENTS, "rebalance event")
+        ).inc(count)
+
+    def set_kafka_lag(self, messages: int) -> None:
+        """Set the messages not yet processed in this replica's partitions."""
+        self.kafka_lag.set(messages)
+
+    def kafka_error(self) -> None:
+        """Count one error the Kafka client reported."""
+        self.kafka_errors.inc()

@@ -12,6 +12,12 @@ its last frame would have been captured, on one monotonic schedule for all
 streams (staggered across one message period so they do not arrive in
 bursts); ``rate="max"`` sends as fast as PUSH accepts. Timestamps ``t`` are
 the frames' capture times in the producer's wall clock either way.
+
+Given a ``kafka://HOST:PORT/TOPIC`` URL instead, the messages go to that topic
+keyed by stream id (:class:`~motiond.daemon.kafka.KafkaProducer`), and every
+message declares its stream's channels and rate: a replica that takes a
+partition over reads its streams from the committed offset on, not from
+their first message.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import numpy as np
 import zmq
 from numpy.typing import NDArray
 
+from motiond.daemon.kafka import KafkaProducer, is_kafka_url, parse_kafka_url
 from motiond.daemon.protocol import MAX_EPOCH, check_stream_id, encode_ingest, shard_of
 from motiond.daemon.security import CurveClient, apply_client
 from motiond.errors import ConfigError, FrameError, MotiondError
@@ -142,7 +149,8 @@ def replay(
     to : str or sequence of str
         The daemon's ingest endpoint (``tcp://127.0.0.1:5555``), or the
         endpoints of daemons sharing the streams, in shard order: stream
-        ``id`` goes to ``to[shard_of(id, len(to))]``.
+        ``id`` goes to ``to[shard_of(id, len(to))]``; or one Kafka topic,
+        ``kafka://HOST:PORT/TOPIC`` (messages keyed by stream id).
     streams : int
         Number of streams; stream i replays ``sources[i % len(sources)]``.
     rate : {"realtime", "max"}
@@ -200,6 +208,13 @@ def replay(
             f"epoch must be 1..{MAX_EPOCH} printable characters, got {epoch[:80]!r}; "
             "leave it out for a random one"
         )
+    kafka = None
+    if any(is_kafka_url(e) for e in endpoints):
+        if len(endpoints) != 1:
+            raise ConfigError(
+                f"replay sends to one Kafka topic, or to ZeroMQ endpoints; got {endpoints}"
+            )
+        kafka = KafkaProducer(parse_kafka_url(endpoints[0]), timeout=send_timeout)
     motions = [_motion(s) for s in sources]
     arrays = [np.ascontiguousarray(m.frames, dtype=np.float32) for m in motions]
     state = []
@@ -213,13 +228,13 @@ def replay(
                 channels=motions[j].channels,
                 rate=motions[j].frame_rate,
                 offset=period * i / streams,
-                shard=shard_of(stream_id, len(endpoints)),
+                shard=shard_of(stream_id, len(endpoints)) if kafka is None else 0,
             )
         )
 
     ctx = context or zmq.Context()
     socks = []
-    for endpoint in endpoints:
+    for endpoint in endpoints if kafka is None else ():
         # One socket per daemon: PUSH would round-robin one socket's messages.
         sock = ctx.socket(zmq.PUSH)
         sock.linger = int(send_timeout * 1000)  # deliver what is queued, within the timeout
@@ -252,7 +267,7 @@ def replay(
                 if wait > 0:
                     time.sleep(wait)
             block = s.frames[s.pos : s.pos + frames_per_message]
-            first = s.seq == 0
+            first = s.seq == 0 or kafka is not None
             data = encode_ingest(
                 s.id,
                 s.seq,
@@ -262,7 +277,10 @@ def replay(
                 rate=s.rate if first else None,
                 epoch=epoch,
             )
-            _send(socks[s.shard], data, endpoints[s.shard], send_timeout)
+            if kafka is not None:
+                kafka.send(s.id, data)
+            else:
+                _send(socks[s.shard], data, endpoints[s.shard], send_timeout)
             last_send = time.monotonic()
             messages += 1
             frames += len(block)
@@ -286,6 +304,8 @@ def replay(
             sock.close()
         if context is None:
             ctx.term()
+    if kafka is not None:
+        kafka.close()  # delivers what is queued, or raises DeliveryError
     return ReplayStats(
         streams=streams,
         messages=messages,

@@ -66,6 +66,7 @@ from motiond.daemon.config import DaemonConfig, parse_host_port
 from motiond.daemon.events import ErrorEvent, Prediction
 from motiond.daemon.http import HealthServer
 from motiond.daemon.intake import Batch, Intake
+from motiond.daemon.kafka import KafkaIngest, parse_kafka_url
 from motiond.daemon.logs import ThrottledLog, configure_logging
 from motiond.daemon.metrics import DaemonMetrics
 from motiond.daemon.notify import notify, reloading_states, watchdog_interval
@@ -156,6 +157,7 @@ class Server:
         self._sub: zmq.Socket[bytes] | None = None
         self._pub: zmq.Socket[bytes] | None = None
         self._ingest: list[zmq.Socket[bytes]] = []
+        self._kafka: KafkaIngest | None = None  # with ingest = kafka://... (daemon/kafka.py)
         self._poller = zmq.Poller()
         # The ingest sockets alone: the drain must not wake for handshake events.
         self._ingest_poller = zmq.Poller()
@@ -275,6 +277,14 @@ class Server:
         if self._monitor is not None:
             for monitor in self._monitor.sockets:
                 self._poller.register(monitor, zmq.POLLIN)
+        if config.ingest:
+            self._kafka = KafkaIngest(
+                parse_kafka_url(config.ingest, need_group=True),
+                metrics=self.metrics,
+                max_messages=MAX_BATCH_MESSAGES,
+                max_frames=config.batch_max_frames,
+            )
+            self._kafka.start()
 
         self._publish_status("ready")
         self._serving = True
@@ -294,6 +304,7 @@ class Server:
                 "event": "ready",
                 "ingest": self.ingest_endpoints,
                 "ingest_connect": list(config.ingest_connect),
+                "ingest_kafka": config.ingest or None,
                 "publish": self.publish_endpoint,
                 "http_port": self.http_port,
                 "model": info,
@@ -359,12 +370,15 @@ class Server:
             if self.health is not None:
                 self.health.beat()
             self._reload_step()
-            events = dict(self._poller.poll(POLL_MS))
+            # With Kafka, the client's consume() below is the wait.
+            events = dict(self._poller.poll(POLL_MS if self._kafka is None else 0))
             if monitors and monitors.intersection(events):
                 assert self._monitor is not None
                 self._monitor.drain(0)
             if ingest.intersection(events):
                 self._pump()
+            if self._kafka is not None:
+                self._kafka.pump(self.intake, self._process, POLL_MS / 1000)
             now = self.clock()
             if now >= next_evict:
                 self._evict(now)
@@ -607,6 +621,8 @@ class Server:
         if self._closed:
             return
         self._closed = True
+        if self._kafka is not None:
+            self._kafka.close()  # commits what was processed, leaves the group
         if self._monitor is not None:
             self._monitor.close()
         for sock in (self._pull, self._sub):

@@ -190,6 +190,12 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     return 1 if stats.timed_out else 0
 
 
+def _cmd_proxy(args: argparse.Namespace) -> int:
+    from motiond.daemon.proxy import main as proxy
+
+    return proxy(args.upstreams, args.bind, sndhwm=args.sndhwm)
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from motiond.daemon.config import config_from_args
     from motiond.daemon.server import main as serve
@@ -353,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="ADDR",
         help="the daemon's ingest endpoint (tcp://host:5555); repeat for daemons sharing the "
-        "streams, in shard order",
+        "streams, in shard order; or a Kafka topic, kafka://HOST:PORT/TOPIC (keyed by stream id)",
     )
     p.add_argument("--streams", type=int, default=1, metavar="N", help="number of streams (1)")
     p.add_argument(
@@ -396,6 +402,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_curve_client_options(p)
     p.set_defaults(run=_cmd_watch)
+
+    p = sub.add_parser(
+        "proxy",
+        help="one publish endpoint for the predictions of several daemons",
+        description="Connect an XSUB socket to each daemon's publish endpoint and bind one XPUB "
+        "endpoint for subscribers (zmq.proxy): subscriptions go up, predictions come down. "
+        "SIGTERM stops it.",
+    )
+    p.add_argument(
+        "--from",
+        dest="upstreams",
+        required=True,
+        action="append",
+        metavar="ADDR",
+        help="a daemon's publish endpoint (tcp://host:5556); repeat for each replica",
+    )
+    p.add_argument(
+        "--bind",
+        default="tcp://127.0.0.1:5557",
+        metavar="ADDR",
+        help="where subscribers connect (tcp://127.0.0.1:5557)",
+    )
+    p.add_argument(
+        "--sndhwm",
+        type=int,
+        default=10000,
+        metavar="N",
+        help="messages queued per subscriber before it misses some (10000)",
+    )
+    p.set_defaults(run=_cmd_proxy)
 
     from motiond.daemon.config import add_arguments
 

@@ -29,6 +29,10 @@ TYPES = {
     "motiond_reloads": "counter",
     "motiond_curve_handshake_failures": "counter",
     "motiond_published": "counter",
+    "motiond_kafka_assigned_partitions": "gauge",
+    "motiond_kafka_rebalance_partitions": "counter",
+    "motiond_kafka_lag_messages": "gauge",
+    "motiond_kafka_client_errors": "counter",
 }
 
 
@@ -76,7 +80,10 @@ def test_fixed_label_values_exist_at_zero(metrics: DaemonMetrics) -> None:
         assert got[("motiond_curve_handshake_failures_total", (("kind", kind),))] == 0
     assert got[("motiond_reloads_total", (("result", "ok"),))] == 0
     assert got[("motiond_reloads_total", (("result", "failed"),))] == 0
-    assert got[("motiond_stream_evictions_total", (("reason", "ttl"),))] == 0
+    for reason in ("ttl", "rebalance"):
+        assert got[("motiond_stream_evictions_total", (("reason", reason),))] == 0
+    for event in ("assigned", "revoked", "lost"):
+        assert got[("motiond_kafka_rebalance_partitions_total", (("event", event),))] == 0
     assert RESTART_REASONS == ("epoch", "declared_seq0")
     for reason in RESTART_REASONS:
         assert got[("motiond_stream_restarts_total", (("reason", reason),))] == 0

@@ -86,11 +86,13 @@ def loaded_after(statement: str) -> set[str]:
     return set(json.loads(out.stdout))
 
 
-def test_the_daemon_starts_without_the_trainer_onnx_or_scipy() -> None:
+def test_the_daemon_starts_without_the_trainer_onnx_scipy_or_kafka() -> None:
     loaded = loaded_after("import motiond.daemon.server")
     assert "motiond.daemon.server" in loaded
     assert "onnxruntime" in loaded
-    unwanted = {m for m in loaded if m.split(".")[0] in {"onnx", "scipy", "joblib"}}
+    unwanted = {
+        m for m in loaded if m.split(".")[0] in {"onnx", "scipy", "joblib", "confluent_kafka"}
+    }
     unwanted |= {m for m in loaded if m.startswith("motiond.trainer")}
     assert unwanted == set()
 
