@@ -96,6 +96,11 @@ class KafkaURL:
     rewind: float | None = None
     options: Mapping[str, str] = field(default_factory=dict)
 
+    def display(self) -> str:
+        """The URL without the client properties (which may hold credentials), for logs."""
+        group = f"?group={self.group}" if self.group else ""
+        return f"{KAFKA_SCHEME}{self.bootstrap}/{self.topic}{group}"
+
 
 def is_kafka_url(text: str) -> bool:
     """Whether ``text`` names a Kafka topic (``kafka://...``) rather than a ZeroMQ endpoint."""
@@ -229,8 +234,13 @@ class KafkaIngest:
         """The partitions this replica owns, sorted."""
         return sorted(self._next)
 
-    def start(self) -> None:
+    def start(self, consumer: Any = None) -> None:
         """Make the client and subscribe (the group join happens in later pumps).
+
+        Parameters
+        ----------
+        consumer : confluent_kafka.Consumer, optional
+            A client to use instead of making one from the URL (tests).
 
         Raises
         ------
@@ -259,7 +269,7 @@ class KafkaIngest:
             str(conf.get("group.protocol", "classic")) == "consumer" or "cooperative" in strategy
         )
         try:
-            self._consumer = ck.Consumer(conf)
+            self._consumer = ck.Consumer(conf) if consumer is None else consumer
             self._consumer.subscribe(
                 [self.url.topic],
                 on_assign=self._on_assign,

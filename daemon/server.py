@@ -304,7 +304,7 @@ class Server:
                 "event": "ready",
                 "ingest": self.ingest_endpoints,
                 "ingest_connect": list(config.ingest_connect),
-                "ingest_kafka": config.ingest or None,
+                "ingest_kafka": self._kafka.url.display() if self._kafka is not None else None,
                 "publish": self.publish_endpoint,
                 "http_port": self.http_port,
                 "model": info,

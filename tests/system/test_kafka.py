@@ -275,7 +275,8 @@ def test_two_replicas_share_a_topic_and_the_survivor_takes_over_after_sigkill(
         for r in replicas:
             r.wait_ready()
         assert survivor.ready["ingest"] == []
-        assert survivor.ready["ingest_kafka"] == url
+        # The ready line leaves the client properties out (they may hold credentials).
+        assert survivor.ready["ingest_kafka"] == f"kafka://{broker.bootstrap}/{TOPIC}?group={GROUP}"
         preds = Predictions([r.ready["publish"] for r in replicas])
         joined = wait_until(
             lambda: (
