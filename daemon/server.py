@@ -6,7 +6,8 @@ A message's path through the daemon, and the module of each step:
    socket bound at ``ingest_bind``, a SUB socket connected to
    ``ingest_connect``) with a short timeout and, when one is readable,
    drains up to :data:`MAX_BATCH_MESSAGES` messages (or ``batch_max_frames``
-   frames) without blocking;
+   frames) without blocking; with ``ingest = kafka://...`` the loop takes
+   them from the Kafka client instead (:mod:`~motiond.daemon.kafka`);
 2. **decode** (:mod:`~motiond.daemon.intake` on
    :mod:`~motiond.daemon.protocol`, the one place wire input is validated):
    each message becomes a frame block of one batch, with the channels and
