@@ -45,8 +45,8 @@ TOPIC = "frames"
 GROUP = "motiond"
 PARTITIONS = 4
 STREAMS = 40
-#: Seconds of replay; the kill comes once every stream has been classified.
-DURATION = 24.0
+#: Seconds the streams go on after the survivor classified every one of them.
+AFTER = 3.0
 #: The longest a stream may go unclassified by the survivor after the kill:
 #: the 6 s session timeout, the rebalance, and the rewound window read again.
 RECOVERY = 30.0
@@ -300,7 +300,6 @@ def test_two_replicas_share_a_topic_and_the_survivor_takes_over_after_sigkill(
                         rate="realtime",
                         frames_per_message=4,
                         loop=True,
-                        duration=DURATION,
                         stop=stop,
                     )
                 )
@@ -308,7 +307,6 @@ def test_two_replicas_share_a_topic_and_the_survivor_takes_over_after_sigkill(
                 errors.append(err)
 
         producer = threading.Thread(target=produce, name="test-replay", daemon=True)
-        t_replay = time.monotonic()
         producer.start()
         ids = {f"replay-{i}" for i in range(STREAMS)}
         sessions = {r.ready["session"]: r.name for r in replicas}
@@ -329,7 +327,7 @@ def test_two_replicas_share_a_topic_and_the_survivor_takes_over_after_sigkill(
         victim.proc.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
         victim.proc.wait(WAIT)
-        assert t_kill - t_replay < DURATION - 10, "the kill must come well before the end"
+        assert producer.is_alive(), "the streams must still run when the replica dies"
 
         wait_until(lambda: survivor.owned == set(range(PARTITIONS)), "the takeover", RECOVERY)
         takeover = time.monotonic() - t_kill
@@ -346,7 +344,9 @@ def test_two_replicas_share_a_topic_and_the_survivor_takes_over_after_sigkill(
               f"classified by the survivor within {worst:.1f} s")  # fmt: skip
         assert worst < RECOVERY
 
-        producer.join(DURATION + WAIT)
+        time.sleep(AFTER)
+        stop.set()
+        producer.join(WAIT)
         assert not producer.is_alive()
         assert not errors, errors
         (stats,) = sent
