@@ -624,8 +624,12 @@ def test_a_late_subscriber_learns_the_state_from_a_heartbeat(
         uptimes = [s["uptime_seconds"] for s in sub.statuses[:3]]
         assert uptimes == sorted(uptimes)
         assert uptimes[2] - uptimes[0] >= 0.3  # two intervals of 0.2 s, less the poll
-        # starting + ready + at least the three received
-        assert metric(server, "motiond_published_total", kind="status") >= 5
+        # starting + ready + at least the three received; the loop counts a message
+        # just after sending it, so the count may trail what the subscriber has.
+        wait_for(
+            lambda: metric(server, "motiond_published_total", kind="status") >= 5,
+            what="the published statuses counted",
+        )
     assert all(s["heartbeat"] for s in sub.statuses if s["state"] != "stopping")
     sub.sock.close()
 
