@@ -2,21 +2,24 @@
 
 ``motiond train`` and ``motiond evaluate`` both take their files from here,
 so a file is found, labelled, grouped and read (at its table's rate) the same
-way on both sides.
+way on both sides. A table's row may annotate a span of its file
+(:class:`~motiond.io.labels.Span`); its :class:`LabelledFile` then stands
+for that span alone, and a file of several spans is several items (one per
+row, in the table's order).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from motiond.errors import ConfigError
-from motiond.io.labels import SKELETON_LABEL, read_index
+from motiond.io.labels import SKELETON_LABEL, Span, read_index
 from motiond.io.loader import SUPPORTED_SUFFIXES, load_motion
 from motiond.models.motion import Motion
 
-__all__ = ["LabelledFile", "find_labelled"]
+__all__ = ["LabelledFile", "by_file", "find_labelled", "load_items"]
 
 
 @dataclass(frozen=True)
@@ -32,16 +35,52 @@ class LabelledFile:
     frame_rate : float or None
         Frames per second from the labels table's ``fps`` column; None: the
         file's own rate (120 for AMC, which states none).
+    span : Span or None
+        The annotated part of the file (``start`` and ``end`` columns);
+        None: the whole file.
     """
 
     path: Path
     label: str
     group: str
     frame_rate: float | None = None
+    span: Span | None = None
+
+    def __str__(self) -> str:
+        """The path, and the span where there is one (``a.amc[2-4.5 s]``)."""
+        return str(self.path) if self.span is None else f"{self.path}[{self.span.describe()}]"
 
     def load(self) -> Motion:
-        """The file's motion, at the table's rate where it gives one."""
+        """The item's motion (its span), at the table's rate where it gives one."""
+        return self.cut(self.load_file())
+
+    def load_file(self) -> Motion:
+        """The whole file's motion, whatever the span."""
         return load_motion(self.path, frame_rate=self.frame_rate)
+
+    def frame_range(self, motion: Motion) -> tuple[int, int]:
+        """Frames ``[i0, i1)`` of the whole file's ``motion`` that the item covers.
+
+        Raises
+        ------
+        ConfigError
+            The span runs past the file's end or holds no frame (naming the
+            file and the table's row).
+        """
+        if self.span is None:
+            return 0, motion.n_frames
+        return self.span.frame_range(motion.frame_rate, motion.n_frames, self.path)
+
+    def cut(self, motion: Motion) -> Motion:
+        """The item's part of the whole file's ``motion`` (all of it without a span).
+
+        A span is its own trial piece: its windows never reach across its
+        boundaries, so none mixes two labels.
+        """
+        if self.span is None:
+            return motion
+        i0, i1 = self.frame_range(motion)
+        return motion.replace(frames=motion.frames[i0:i1])
 
 
 PathLike = str | Path
@@ -56,21 +95,45 @@ def _as_list(value: PathLike | Sequence[PathLike] | None) -> list[Path]:
 
 
 def _from_table(root: Path, table: Path) -> list[LabelledFile]:
+    # read_index refuses a file twice without spans, or spans that overlap: twice
+    # would weigh one trial double; under two labels it is both.
     items = []
-    seen: dict[str, str] = {}
     for row in read_index(table):
         if row.label == SKELETON_LABEL:
             continue
-        if row.file in seen:
-            # Twice would weigh one trial double; under two labels it is both.
-            raise ConfigError(
-                f"{table}: {row.file} is listed twice (as {seen[row.file]!r} and "
-                f"{row.label!r}); keep one row per file"
-            )
-        seen[row.file] = row.label
         group = row.subject or str(Path(row.file).parent)
-        items.append(LabelledFile(root / row.file, row.label, group, row.fps))
+        items.append(LabelledFile(root / row.file, row.label, group, row.fps, row.span))
     return items
+
+
+def load_items(
+    items: Sequence[LabelledFile], motions: Mapping[Path, Motion] | None = None
+) -> dict[LabelledFile, Motion]:
+    """Each item's motion (its span): every file read once, or taken from ``motions``.
+
+    Parameters
+    ----------
+    items : sequence of LabelledFile
+    motions : mapping of path -> Motion, optional
+        Whole files already loaded (others are read).
+    """
+    files: dict[Path, Motion] = dict(motions or {})
+    out: dict[LabelledFile, Motion] = {}
+    for it in items:
+        if it.path not in files:
+            files[it.path] = it.load_file()
+        out[it] = it.cut(files[it.path])
+    return out
+
+
+def by_file(items: Sequence[LabelledFile]) -> dict[Path, list[LabelledFile]]:
+    """The items of each file (its spans), files in first-seen order, spans in time order."""
+    out: dict[Path, list[LabelledFile]] = {}
+    for it in items:
+        out.setdefault(it.path, []).append(it)
+    for spans in out.values():
+        spans.sort(key=lambda it: (it.span.start or 0.0) if it.span is not None else 0.0)
+    return out
 
 
 def _from_folders(root: Path) -> list[LabelledFile]:
@@ -126,19 +189,22 @@ def find_labelled(
     if not folders:
         raise ConfigError("no data folder: give --data DIR, or --labels TSV")
     items: list[LabelledFile] = []
+    source: list[int] = []
     for i, root in enumerate(folders):
         if not root.is_dir():
             raise ConfigError(f"data folder {root} does not exist")
-        items += _from_table(root, tables[i]) if tables else _from_folders(root)
-    where: dict[Path, str] = {}
-    for it in items:
+        found = _from_table(root, tables[i]) if tables else _from_folders(root)
+        items += found
+        source += [i] * len(found)
+    where: dict[Path, tuple[int, str]] = {}
+    for it, src in zip(items, source, strict=True):
         key = it.path.resolve()
-        if key in where:
+        if key in where and where[key][0] != src:
             raise ConfigError(
-                f"{it.path} is listed twice, as {where[key]!r} and {it.label!r}: two tables or "
+                f"{it.path} is listed twice, as {where[key][1]!r} and {it.label!r}: two tables or "
                 "folders name one file; keep it in one of them"
             )
-        where[key] = it.label
+        where[key] = (src, it.label)
     present = list(dict.fromkeys(it.label for it in items))
     if classes:
         missing = [c for c in classes if c not in present]

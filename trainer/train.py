@@ -62,7 +62,7 @@ from motiond.models.recognition import DescriptorSpec, window_descriptors, windo
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.labelled import LabelledFile
+from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
 
 __all__ = [
@@ -273,7 +273,7 @@ def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM
     return out
 
 
-def _check_training_data(loaded: Mapping[Path, Motion]) -> None:
+def _check_training_data(loaded: Mapping[LabelledFile, Motion]) -> None:
     """Refuse files that would spoil every class's fit, naming them.
 
     A NaN makes the preprocessing mean NaN (and the first class's fit fail,
@@ -329,7 +329,8 @@ def train(
     items : sequence of LabelledFile
     config : TrainConfig, optional
     motions : mapping of path -> Motion, optional
-        Already loaded motions (others are loaded).
+        Already loaded whole files (others are loaded); an item with a span
+        takes its part of the file.
     model_cache : dict, optional
         Reuse of class GPDMs across calls (cross-validation): keyed by the
         space, its sorted training files and the GPDM settings. A class GPDM
@@ -340,13 +341,13 @@ def train(
     """
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
-    loaded = {it.path: (motions or {}).get(it.path) or it.load() for it in items}
+    loaded = load_items(items, motions)
     _check_training_data(loaded)
-    ordered = [loaded[it.path] for it in items]
+    ordered = [loaded[it] for it in items]
     prep = Preprocessor(
         target_rate=cfg.rate, root_joint=cfg.root_joint, exclude_joints=cfg.exclude_joints
     ).fit(ordered)
-    feats = {it.path: prep.features(loaded[it.path]) for it in items}
+    feats = {it: prep.features(loaded[it]) for it in items}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
         logger.warning(
@@ -371,12 +372,12 @@ def train(
         prep.scale_.tobytes(),  # the reuse below holds for one scale only
     )
     for space, its in by_space.items():
-        key = (space, tuple(sorted(str(it.path) for it in its)), settings_key)
+        key = (space, tuple(sorted(str(it) for it in its)), settings_key)
         keys[space] = key
         if model_cache is not None and key in model_cache:
             models[space] = _recentred(model_cache[key], prep)
         else:
-            need[space] = [(feats[it.path] - prep.mean_) / prep.scale_ for it in its]
+            need[space] = [(feats[it] - prep.mean_) / prep.scale_ for it in its]
     fit_summary: dict[str, dict[str, Any]] = {}
     if need:
         fitted = fit_class_models(
@@ -436,7 +437,7 @@ def train(
         "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
         "smoothing_windows": cfg.smoothing_windows,
         "training": {
-            "files": [str(it.path) for it in items],
+            "files": [str(it) for it in items],
             "n_files": len(items),
             "frames": int(sum(_motion_frames(m) for m in ordered)),
             "feature_frames": int(sum(f.shape[0] for f in feats.values())),
@@ -449,10 +450,10 @@ def train(
     session = load_session(graph)
     rows, labels, groups = [], [], []
     for it in items:
-        lat = run_projection(session, feats[it.path]).astype(np.float64)
+        lat = run_projection(session, feats[it]).astype(np.float64)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
         if sums.moments.shape[0] == 0:
-            logger.warning("%s: shorter than one window; no prototypes from it", it.path)
+            logger.warning("%s: shorter than one window; no prototypes from it", it)
             continue
         rows.append(window_descriptors(spec, sums))
         labels += [it.label] * sums.moments.shape[0]
@@ -472,7 +473,7 @@ def train(
     manifest["training"]["per_class"] = {
         c: {
             "files": sum(it.label == c for it in items),
-            "frames": int(sum(_motion_frames(loaded[it.path]) for it in items if it.label == c)),
+            "frames": int(sum(_motion_frames(loaded[it]) for it in items if it.label == c)),
             "prototypes": labels.count(c),
         }
         for c in classes
@@ -484,7 +485,7 @@ def train(
 def _reduce(
     models: dict[str, GPDM],
     prep: Preprocessor,
-    feats: Mapping[Path, np.ndarray],
+    feats: Mapping[LabelledFile, np.ndarray],
     max_centres: int,
 ) -> tuple[dict[str, GPDM], dict[str, dict[str, Any]]]:
     """Every space's projection on at most ``max_centres`` centres (fitted on all frames)."""

@@ -10,7 +10,7 @@ import pytest
 from motiond.errors import ConfigError
 from motiond.io.labels import read_index
 from motiond.io.loader import load_motion
-from motiond.trainer.labelled import LabelledFile, find_labelled
+from motiond.trainer.labelled import LabelledFile, by_file, find_labelled, load_items
 
 pytestmark = pytest.mark.data
 
@@ -101,3 +101,40 @@ def test_a_listed_file_is_read_at_its_tables_rate(tmp_path: Path, cmu_dir: Path)
 def test_no_folder_and_no_table_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="no data folder: give --data DIR, or --labels TSV"):
         find_labelled(None, None)
+
+
+def test_rows_with_spans_are_items_that_stand_for_their_part(cmu_dir: Path, tmp_path: Path) -> None:
+    walk = next(r for r in read_index(cmu_dir / "INDEX.tsv") if r.label == "walk")
+    table = tmp_path / "labels.tsv"
+    table.write_text(
+        "file\tlabel\tstart\tend\n"
+        f"{walk.file}\tsit\t1\t3\n"
+        f"{walk.file}\twalk\t0\t0.5\n"
+        f"{walk.file}\trun\t99\t100\n"
+    )
+    sit, first, late = find_labelled(cmu_dir, table)
+    assert (sit.label, first.label) == ("sit", "walk")
+    assert str(first) == f"{first.path}[0-0.5 s]"
+    whole = first.load_file()
+    np.testing.assert_array_equal(first.load().frames, whole.frames[:60])
+    np.testing.assert_array_equal(sit.load().frames, whole.frames[120:360])
+    assert [it.label for it in by_file([sit, first])[first.path]] == ["walk", "sit"]
+    loaded = load_items([sit, first], {first.path: whole})
+    assert loaded[sit].n_frames == 240
+    # Past the file's end: the error names the file and the table's row.
+    with pytest.raises(
+        ConfigError, match=rf"labels.tsv:4: {late.path}: the span 99-100 s ends past"
+    ):
+        late.load()
+
+
+def test_two_tables_naming_one_file_are_refused_even_with_spans(
+    cmu_dir: Path, tmp_path: Path
+) -> None:
+    walk = next(r for r in read_index(cmu_dir / "INDEX.tsv") if r.label == "walk")
+    a, b = tmp_path / "a.tsv", tmp_path / "b.tsv"
+    a.write_text(f"file\tlabel\tstart\tend\n{walk.file}\twalk\t0\t1\n")
+    b.write_text(f"file\tlabel\tstart\tend\n{walk.file}\tsit\t2\t3\n")
+    assert len(find_labelled(cmu_dir, a)) == 1
+    with pytest.raises(ConfigError, match="two tables or folders name one file"):
+        find_labelled([cmu_dir, cmu_dir], [a, b])

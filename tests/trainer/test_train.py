@@ -275,3 +275,41 @@ def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
     assert model.manifest["matching"]["normalization"] == "max"
     assert model.matcher.prototypes_.shape[1] == 4
     assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100
+
+
+def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> None:
+    golf, sit = (
+        find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=[c])[:2] for c in ("golf", "sit")
+    )
+    name = golf[0].path.relative_to(cmu_dir)
+    table = tmp_path / "spans.tsv"
+    table.write_text(
+        "file\tlabel\tstart\tend\n"
+        f"{name}\tgolf\t0\t2\n{name}\tsit\t2\t3.7\n"
+        + "".join(f"{it.path.relative_to(cmu_dir)}\t{it.label}\t\t\n" for it in golf[1:] + sit)
+    )
+    items = find_labelled(cmu_dir, table)
+    trained = train(items, QUICK)
+    model, hop = trained.model, trained.manifest["prototype_hop_frames"]
+
+    def descriptors(motion: Motion) -> np.ndarray:
+        feats = model.preprocessor.features(motion)
+        return window_descriptors(
+            model.spec, window_sums(model.project(feats), model.spec.window, hop)
+        )
+
+    # The prototypes are the windows of each span as a trial piece of its own.
+    assert trained.manifest["training"]["prototypes"] == sum(
+        descriptors(it.load()).shape[0] for it in items
+    )
+    assert trained.manifest["training"]["per_class"]["sit"]["prototypes"] == sum(
+        descriptors(it.load()).shape[0] for it in items if it.label == "sit"
+    )
+    assert f"{golf[0].path}[2-3.7 s]" in trained.manifest["training"]["files"]
+    # No prototype is a window that crosses the span boundary at 2 s (80 frames at 40 Hz).
+    whole = descriptors(golf[0].load_file())
+    w = model.spec.window
+    starts = np.arange(whole.shape[0]) * hop
+    crossing = whole[(starts < 80) & (starts + w > 80)]
+    assert crossing.shape[0] > 0
+    assert model.matcher.class_distances(crossing).min() > 0.05
