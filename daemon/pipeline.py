@@ -643,6 +643,10 @@ class Pipeline:
             stats.labels[label] += 1
         return preds
 
+    def rule_info(self) -> dict[str, Any]:
+        """The published-label rule and its parameters (what evaluations report)."""
+        return {"rule": "majority", "windows": self.smoothing}
+
     def _space_of(self, label: str) -> int:
         spaces = self.model.spaces
         return spaces.index(label) if label in spaces else 0

@@ -42,10 +42,10 @@ from motiond.errors import MotiondError, SpecError
 from motiond.models.matching import UNKNOWN
 from motiond.models.motion import Motion
 from motiond.models.recogniser import Recogniser
-from motiond.trainer.labelled import LabelledFile
+from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.scores import Report, classification_report, file_accuracy, majority_vote
 
-__all__ = ["EVALUATION_FORMAT", "EVALUATION_VERSION", "Evaluation", "evaluate"]
+__all__ = ["EVALUATION_FORMAT", "EVALUATION_VERSION", "Evaluation", "evaluate", "stream_files"]
 
 EVALUATION_FORMAT = "motiond-evaluation"
 #: Version of the ``--json`` layout (docs/evaluation.md).
@@ -176,34 +176,36 @@ def _check_scorable(model: Recogniser, path: Path, motion: Motion) -> None:
         )
 
 
-def evaluate(
-    model: Recogniser,
-    items: Sequence[LabelledFile],
-    *,
-    settings: PipelineSettings | None = None,
-    motions: Mapping[Path, Motion] | None = None,
-) -> Evaluation:
-    """Stream every file through a fresh :class:`Pipeline` and score the windows.
+def stream_files(
+    pipe: Pipeline,
+    names: Sequence[str],
+    sources: Sequence[str],
+    data: Sequence[tuple[NDArray[np.float32], tuple[str, ...]]],
+    rates: Sequence[float],
+) -> tuple[dict[str, list[Prediction]], float, float, int]:
+    """Stream every motion through ``pipe`` concurrently, one frame per stream per call.
+
+    Each stream declares its channels and rate in its first message, its
+    frame t has the time ``t / rate``, and it is flushed after its last frame.
 
     Parameters
     ----------
-    model : Recogniser
-    items : sequence of LabelledFile
-    settings : PipelineSettings, optional
-        Default: the bundle's window, hop and smoothing, rejection on, and
-        room for every file as its own stream.
-    motions : mapping of path -> Motion, optional
-        Already loaded motions.
+    pipe : Pipeline
+    names : sequence of S str
+        Stream ids.
+    sources : sequence of S str
+        What each stream is (a path), for errors.
+    data : sequence of S ((T_i, D_i) float32 array, channels)
+    rates : sequence of S float
+
+    Returns
+    -------
+    predictions : dict of stream -> list of Prediction
+    seconds, inference_seconds : float
+        Wall time in the pipeline, and of it in onnxruntime.
+    windows : int
     """
-    cfg = settings or PipelineSettings(max_streams=max(len(items), 1))
-    pipe = Pipeline(model, cfg)
-    loaded = {it.path: (motions or {}).get(it.path) or it.load() for it in items}
-    for it in items:
-        _check_scorable(model, it.path, loaded[it.path])
-    names = [f"{i}:{it.path.name}" for i, it in enumerate(items)]
-    path_of = dict(zip(names, (it.path for it in items), strict=True))
-    data = [_stream_frames(loaded[it.path]) for it in items]
-    rates = [float(loaded[it.path].frame_rate) for it in items]
+    path_of = dict(zip(names, sources, strict=True))
     preds: dict[str, list[Prediction]] = {n: [] for n in names}
     seconds = 0.0
     inference = 0.0
@@ -245,6 +247,41 @@ def evaluate(
                 inference += sum(st.inference_seconds)
                 n_windows += st.windows
                 preds[name] += tail
+    return preds, seconds, inference, n_windows
+
+
+def evaluate(
+    model: Recogniser,
+    items: Sequence[LabelledFile],
+    *,
+    settings: PipelineSettings | None = None,
+    motions: Mapping[Path, Motion] | None = None,
+) -> Evaluation:
+    """Stream every file through a fresh :class:`Pipeline` and score the windows.
+
+    Parameters
+    ----------
+    model : Recogniser
+    items : sequence of LabelledFile
+    settings : PipelineSettings, optional
+        Default: the bundle's window, hop and smoothing, rejection on, and
+        room for every file as its own stream.
+    motions : mapping of path -> Motion, optional
+        Already loaded whole files. An item with a span is its own clip (its
+        part of the file).
+    """
+    cfg = settings or PipelineSettings(max_streams=max(len(items), 1))
+    pipe = Pipeline(model, cfg)
+    loaded = load_items(items, motions)
+    for it in items:
+        _check_scorable(model, it.path, loaded[it])
+    names = [f"{i}:{it.path.name}" for i, it in enumerate(items)]
+    path_of = dict(zip(names, (it.path for it in items), strict=True))
+    data = [_stream_frames(loaded[it]) for it in items]
+    rates = [float(loaded[it].frame_rate) for it in items]
+    preds, seconds, inference, n_windows = stream_files(
+        pipe, names, [str(p) for p in path_of.values()], data, rates
+    )
 
     classes = model.classes
     y_true: list[str] = []
@@ -258,12 +295,12 @@ def evaluate(
         if known:
             y_true += [it.label] * len(labels)
             y_pred += labels
-            files += [str(it.path)] * len(labels)
+            files += [str(it)] * len(labels)
         else:
             unseen.setdefault(it.label, []).extend(labels)
         per_file.append(
             {
-                "file": str(it.path),
+                "file": str(it),
                 "label": it.label,
                 "known": known,
                 "predicted": majority_vote([name] * len(labels), labels)[name] if labels else None,
@@ -291,5 +328,5 @@ def evaluate(
         inference_seconds=inference,
         frames=int(sum(d[0].shape[0] for d in data)),
         windows=n_windows,
-        predictions={str(it.path): preds[n] for n, it in zip(names, items, strict=True)},
+        predictions={str(it): preds[n] for n, it in zip(names, items, strict=True)},
     )

@@ -147,3 +147,64 @@ def plot_bundle(model: Any, bundle_dir: str | Path, out_dir: str | Path) -> list
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def plot_timelines(ev: Any, out_dir: str | Path) -> Path:
+    """``evaluate --continuous --plot``: ``timelines.png``, one strip per stream.
+
+    Per stream (a :class:`~motiond.trainer.continuous.Timeline` of a
+    :class:`~motiond.trainer.continuous.ContinuousEvaluation`), three rows
+    of coloured segments against time, the annotation (``truth``), the
+    published label and the raw window label (unannotated time and time
+    before the first prediction left blank), and under them the latest
+    window's confidence (its margin).
+    """
+    import numpy as np
+
+    from motiond.trainer.segmental import NOTHING, segments
+
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ev.timelines
+    names = sorted(
+        {x for tl in lines for seq in (tl.truth, tl.published, tl.raw) for x in seq if x}
+    )
+    cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
+    colour = {c: cmap(i % cmap.N) for i, c in enumerate(names)}
+    n = max(len(lines), 1)
+    fig, axes = plt.subplots(
+        2 * n, 1, figsize=(11, 1.9 * n + 0.6), squeeze=False, height_ratios=[1.3, 0.6] * n
+    )
+    for i, tl in enumerate(lines):
+        ax, conf = axes[2 * i, 0], axes[2 * i + 1, 0]
+        rows = (
+            ("truth", [NOTHING if x is None else x for x in tl.truth]),
+            ("published", tl.published),
+            ("raw", tl.raw),
+        )
+        for r, (_, seq) in enumerate(rows):
+            for s in segments(seq):
+                if s.label != NOTHING:
+                    ax.broken_barh(
+                        [(s.start / tl.rate, (s.end - s.start) / tl.rate)],
+                        (2 - r - 0.4, 0.8),
+                        color=colour[s.label],
+                    )
+        ax.set_yticks([2, 1, 0], [name for name, _ in rows], fontsize=7)
+        ax.set_xlim(0, len(tl.truth) / tl.rate)
+        ax.set_title(Path(tl.file).name, fontsize=8, loc="left")
+        ax.tick_params(labelsize=6)
+        t = np.arange(len(tl.confidence)) / tl.rate
+        conf.plot(t, tl.confidence, lw=0.7, color="0.3")
+        conf.set_xlim(0, len(tl.truth) / tl.rate)
+        conf.set_ylabel("margin", fontsize=6)
+        conf.tick_params(labelsize=6)
+    axes[-1, 0].set_xlabel("seconds")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colour[c]) for c in names]
+    fig.legend(handles, names, loc="upper right", fontsize=7, ncol=min(len(names), 6))
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    path = out / "timelines.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -146,6 +146,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     settings = PipelineSettings(
         max_streams=len(items) + 1, rejection=not args.no_rejection, smoothing=args.smoothing
     )
+    if args.continuous:
+        from motiond.trainer.continuous import evaluate_continuous
+
+        cont = evaluate_continuous(model, items, settings=settings)
+        print(cont.dump_json() if args.json else cont.format())
+        if args.plot:
+            from motiond.trainer.plots import plot_timelines
+
+            print(f"wrote {plot_timelines(cont, args.plot)}", file=sys.stderr)
+        return 0
     ev = evaluate(model, items, settings=settings)
     print(ev.dump_json() if args.json else ev.format())
     if args.plot:
@@ -330,7 +340,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_arguments(p)
     p.add_argument("--classes", metavar="A,B,...", help="evaluate only files of these classes")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--plot", metavar="DIR", help="write confusion.png here")
+    p.add_argument(
+        "--plot", metavar="DIR", help="write confusion.png (--continuous: timelines.png) here"
+    )
+    p.add_argument(
+        "--continuous",
+        action="store_true",
+        help="stream each file whole and score the published label over time against its "
+        "spans (frame accuracy, segmental F1, edit score, change latency, flicker)",
+    )
     p.add_argument("--no-rejection", action="store_true", help="never predict unknown")
     p.add_argument(
         "--smoothing",
