@@ -43,6 +43,12 @@ class Prediction:
     frames : int
         Preprocessed frames the stream has produced so far (the window ends
         at this one).
+    since : float or None
+        Onset of the current published label: the ``time_end`` of the
+        window that first published it (this one when the label just
+        changed), in the same producer clock as ``time_end``; it stays while
+        the label does. A stream's restart (a gap, a new declaration, a
+        producer's new run) starts the label's run over.
     """
 
     stream: str
@@ -56,6 +62,7 @@ class Prediction:
     top: tuple[tuple[str, float], ...]
     invariants: tuple[float, float, float, float]
     frames: int
+    since: float | None = None
 
 
 @dataclass(frozen=True)

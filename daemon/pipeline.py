@@ -192,6 +192,7 @@ class _Stream:
     last_seen: float = 0.0
     recent: deque[str] = field(default_factory=deque)
     published: str | None = None
+    since: float | None = None  # time_end of the window that first published `published`
 
 
 @dataclass(frozen=True)
@@ -389,6 +390,9 @@ class Pipeline:
         self._acc.reset(st.slot)
         st.t0 = block.time
         st.recent.clear()
+        # The published label's run starts over too: its onset would be on the old clock.
+        st.published = None
+        st.since = None
 
     def close(self, stream: str) -> None:
         """Drop a stream and free its slot."""
@@ -620,7 +624,10 @@ class Pipeline:
             stream = self._slot_stream[slot]
             st = self._streams[stream]
             label = self._smooth(st, match.labels[i])
-            if change_only and label == st.published:
+            time_end = st.t0 + end / rate
+            if label != st.published:
+                st.since = time_end
+            elif change_only:
                 continue
             st.published = label
             m0, m1, m2, m3 = invariants[i]
@@ -629,7 +636,7 @@ class Pipeline:
                     stream=stream,
                     seq=st.out_seq,
                     time_start=st.t0 + (end - self.window + 1) / rate,
-                    time_end=st.t0 + end / rate,
+                    time_end=time_end,
                     label=label,
                     raw_label=classes[near],
                     distance=nearest_distance[i],
@@ -637,6 +644,7 @@ class Pipeline:
                     top=tuple(tops[i]),
                     invariants=(m0, m1, m2, m3),
                     frames=end + 1,
+                    since=st.since,
                 )
             )
             st.out_seq += 1

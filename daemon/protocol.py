@@ -717,6 +717,8 @@ def encode_prediction(pred: Prediction, *, session: str, model: Mapping[str, str
         "frames": int(pred.frames),
         "model": _model_map(model),
     }
+    if pred.since is not None:
+        payload["since"] = float(pred.since)
     return [motion_topic(pred.stream), _pack(payload)]
 
 

@@ -10,6 +10,10 @@ on stderr with the number missed. A new ``session`` (the daemon restarted) or a
 ``seq`` that starts over (the stream was forgotten and came back) resets the
 count for that stream.
 
+A prediction's line shows its label's onset (``since``) and how long the
+label has held; when a stream's label changes, also how long the one before
+held (with ``publish_mode = "change"`` every line is such a change).
+
 Status messages go to stderr as one line each, except the daemon's periodic
 heartbeats (``"heartbeat": true``): in text, a heartbeat is printed only when
 it says something new, the first state heard of a daemon run (a watch started
@@ -81,14 +85,23 @@ class WatchStats:
         return text
 
 
-def format_prediction(p: dict[str, Any]) -> str:
-    """``stream seq=N [t_start, t_end] label distance=... margin=...``."""
-    line = (
-        f"{p['stream']} seq={p['seq']} [{p['t_start']:.3f}, {p['t_end']:.3f}] {p['label']} "
-        f"distance={p['distance']:.4f} margin={p['margin']:.4f}"
-    )
+def format_prediction(p: dict[str, Any], previous: tuple[str, float] | None = None) -> str:
+    """``stream seq=N [t_start, t_end] label since=S (D s) distance=... margin=...``.
+
+    ``since`` is the label's onset and D how long it has held (``t_end -
+    since``), when the daemon sends ``since``. ``previous``, the stream's
+    last label heard and its onset, adds ``after <label> for D s`` when the
+    label changed.
+    """
+    line = f"{p['stream']} seq={p['seq']} [{p['t_start']:.3f}, {p['t_end']:.3f}] {p['label']}"
+    since = p.get("since")
+    if since is not None:
+        line += f" since={float(since):.3f} ({float(p['t_end']) - float(since):.2f} s)"
+    line += f" distance={p['distance']:.4f} margin={p['margin']:.4f}"
     if p.get("raw_label") not in (None, p["label"]):
         line += f" (nearest {p['raw_label']})"
+    if previous is not None and since is not None and previous[0] != p["label"]:
+        line += f" after {previous[0]} for {float(since) - previous[1]:.2f} s"
     return line
 
 
@@ -161,6 +174,8 @@ def watch(
     last: dict[str, tuple[str, int]] = {}
     # session -> last state heard: a heartbeat repeating it is not printed in text.
     states: dict[str, Any] = {}
+    # stream -> (label, since) last heard: how long the label before a change held.
+    onsets: dict[str, tuple[str, float]] = {}
     ctx = context or zmq.Context()
     sock = ctx.socket(zmq.SUB)
     sock.linger = 0
@@ -187,7 +202,7 @@ def watch(
                 if kind != "status":
                     # A v1 payload lacking a field, or one of another type, is skipped
                     # like an undecodable one: watch reads any daemon, or impostor.
-                    line = _line(kind, payload, json_lines)
+                    line = _line(kind, payload, json_lines, onsets)
             except (FrameError, KeyError, TypeError, ValueError) as bad:
                 stats.undecodable += 1
                 print(f"watch: skipped a message: {type(bad).__name__}: {bad}", file=err)
@@ -227,9 +242,17 @@ def watch(
     return stats
 
 
-def _line(kind: str, payload: dict[str, Any], json_lines: bool) -> str:
+def _line(
+    kind: str, payload: dict[str, Any], json_lines: bool, onsets: dict[str, tuple[str, float]]
+) -> str:
     # The text form is made either way: it is what checks the fields.
-    text = format_prediction(payload) if kind == "motion" else format_error(payload)
+    if kind != "motion":
+        text = format_error(payload)
+    else:
+        stream = str(payload["stream"])
+        text = format_prediction(payload, onsets.get(stream))
+        if payload.get("since") is not None:
+            onsets[stream] = (str(payload["label"]), float(payload["since"]))
     return _dump(kind, payload) if json_lines else text
 
 

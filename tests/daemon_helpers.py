@@ -271,6 +271,13 @@ def assert_same(got: list[dict[str, Any]], want: list[Prediction]) -> None:
     np.testing.assert_allclose(
         [p["t_end"] - p["t_start"] for p in got], [w.time_end - w.time_start for w in want]
     )
+    # The label's onset, in the same producer clock as t_end.
+    assert all(w.since is not None for w in want)
+    np.testing.assert_allclose(
+        [p["since"] - p["t_end"] for p in got],
+        [w.since - w.time_end for w in want if w.since is not None],
+        atol=1e-6,
+    )
 
 
 class NotifyListener:

@@ -279,6 +279,27 @@ def test_smoothing_and_publish_on_change(model: Recogniser, motions: dict[str, M
     assert smooth[-1].label == "sit"
 
 
+def test_since_is_the_onset_of_the_published_label(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    frames = np.concatenate(
+        [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
+    )
+    every = _feed(Pipeline(model, PipelineSettings(smoothing=3)), "x", frames)
+    onset = None
+    for i, p in enumerate(every):
+        if i == 0 or p.label != every[i - 1].label:
+            onset = p.time_end
+        assert p.since == onset
+    assert len({p.since for p in every}) >= 2  # the label did change
+    changes = _feed(
+        Pipeline(model, PipelineSettings(smoothing=3, publish_mode="change")), "x", frames
+    )
+    assert [(p.label, p.since) for p in changes] == [
+        (p.label, p.time_end) for i, p in enumerate(every) if p.since == p.time_end
+    ]
+
+
 def _reference_smoothing(labels: list[str], k: int) -> list[str]:
     """Majority of the last k; the published label stays while it ties; else the latest tied."""
     out: list[str] = []

@@ -109,6 +109,37 @@ def test_replayed_streams_are_classified_as_offline(replayed: Replayed) -> None:
     assert replayed.sub.errors == []
 
 
+def test_publish_mode_change_sends_each_label_change_with_its_onset(
+    tiny_bundle: Path, tiny_held_out: list[tuple[Path, str]]
+) -> None:
+    config = make_config(tiny_bundle, publish_mode="change", smoothing_windows=1)
+    ctx = zmq.Context()
+    try:
+        with serving(config) as server:
+            sub = Subscriber.connect(ctx, str(server.publish_endpoint))
+            push = pusher(ctx, server.ingest_endpoints[0])
+            wait_subscribed(server, push, sub)
+            paths = [p for p, _ in tiny_held_out]
+            _, blocks = replay_as_fast_as_taken(paths, server.ingest_endpoints[0], 3, 4, ctx)
+            every = offline(tiny_bundle, replace(config, publish_mode="every"), blocks)
+            runs = {
+                s: [w for i, w in enumerate(v) if i == 0 or w.label != v[i - 1].label]
+                for s, v in every.items()
+            }
+            n = sum(len(v) for v in runs.values())
+            sub.collect(lambda: len(sub.motion) >= n, what=f"{n} label changes")
+            got = sub.by_stream()
+            assert sorted(got) == sorted(runs)
+            for stream, preds in got.items():
+                # Only the changes, numbered 0, 1, ...; each is its own label's onset.
+                assert [p["label"] for p in preds] == [w.label for w in runs[stream]]
+                assert [p["seq"] for p in preds] == list(range(len(preds)))
+                assert [p["since"] for p in preds] == [p["t_end"] for p in preds]
+                assert [p["frames"] for p in preds] == [w.frames for w in runs[stream]]
+    finally:
+        ctx.destroy(linger=0)
+
+
 def test_metrics_and_health_over_http(replayed: Replayed) -> None:
     port = replayed.server.http_port
     assert port is not None

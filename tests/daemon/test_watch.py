@@ -20,7 +20,9 @@ MODEL = {"name": "cmu9", "version": "3", "sha256": "ab" * 32}
 WAIT_MS = 3000
 
 
-def prediction(stream: str, seq: int, label: str = "walk") -> list[bytes]:
+def prediction(
+    stream: str, seq: int, label: str = "walk", since: float | None = None
+) -> list[bytes]:
     pred = Prediction(
         stream=stream,
         seq=seq,
@@ -33,6 +35,7 @@ def prediction(stream: str, seq: int, label: str = "walk") -> list[bytes]:
         top=((label, 0.125),),
         invariants=(1.0, 2.0, 3.0, 4.0),
         frames=40 + seq * 10,
+        since=since,
     )
     return encode_prediction(pred, session="s-1", model=MODEL)
 
@@ -222,3 +225,38 @@ def test_heartbeats_print_in_text_only_when_they_tell_something_new(xpub, json_l
             "watch: daemon s-1 ready (model cmu9 3)",
             "watch: daemon s-2 ready (model cmu9 3)",
         ]
+
+
+def test_lines_show_the_labels_onset_and_how_long_the_one_before_held(xpub) -> None:
+    sock, address = xpub
+    thread, result = start_watch(address, count=3)
+    wait_for_subscriptions(sock, 2)
+    # seq 0 at t_end 1.0, seq 4 at 2.0, seq 8 at 3.0 (t_end = 0.25 seq + 1).
+    for parts in (
+        prediction("cam", 0, "walk", since=1.0),
+        prediction("cam", 4, "walk", since=1.0),
+        prediction("cam", 8, "sit", since=3.0),
+    ):
+        sock.send_multipart(parts)
+    stats, out, _ = finish(thread, result)
+    assert stats.predictions == 3
+    lines = out.splitlines()
+    assert "walk since=1.000 (0.00 s)" in lines[0]
+    assert "walk since=1.000 (1.00 s)" in lines[1]
+    assert "after" not in lines[0] + lines[1]
+    assert "sit since=3.000 (0.00 s)" in lines[2]
+    assert lines[2].endswith("after walk for 2.00 s")
+    # A daemon that sends no since: no onset on the line.
+    from motiond.daemon.watch import format_prediction
+
+    assert "since" not in format_prediction(
+        {
+            "stream": "a",
+            "seq": 0,
+            "t_start": 0.0,
+            "t_end": 1.0,
+            "label": "walk",
+            "distance": 0.1,
+            "margin": 0.2,
+        }
+    )
