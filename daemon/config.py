@@ -188,11 +188,33 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         exclusive_minimum=0,
     ),
     Setting(
+        "label_rule",
+        str,
+        None,
+        "the published-label rule: majority, hysteresis or forward (unset: the bundle's)",
+        choices=("majority", "hysteresis", "forward"),
+    ),
+    Setting(
         "smoothing_windows",
         int,
         None,
-        "publish the majority label of a stream's last k windows (1: off)",
+        "windows of the majority rule (1: each window's own label), or how many in a row "
+        "a new label must lead for under hysteresis",
         minimum=1,
+    ),
+    Setting(
+        "hysteresis_margin",
+        float,
+        None,
+        "hysteresis rule: the lead (log-score) a new label needs",
+        minimum=0,
+    ),
+    Setting(
+        "switch_cost",
+        float,
+        None,
+        "forward rule: the log-score a change of label costs",
+        minimum=0,
     ),
     Setting(
         "publish_mode",
@@ -302,7 +324,10 @@ class DaemonConfig:
     intra_op_threads: int
     window_seconds: float | None
     hop_seconds: float | None
+    label_rule: str | None
     smoothing_windows: int | None
+    hysteresis_margin: float | None
+    switch_cost: float | None
     publish_mode: str
     top_k: int
     rejection: bool

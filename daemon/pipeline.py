@@ -17,8 +17,10 @@ and runs the stages over all their streams at once:
    each latent frame in O(1) and returns the windows completed.
 5. **classify**: descriptors of the completed windows, matched against the
    prototypes in one product.
-6. **publish**: optional majority smoothing over a stream's last k windows,
-   ``every`` or ``change`` publishing, and :class:`Prediction` values.
+6. **publish**: the published-label rule (:mod:`motiond.models.decoding`:
+   majority of the last k windows, hysteresis, or a forward filter with a
+   switching cost) over each stream's window scores, ``every`` or
+   ``change`` publishing, and :class:`Prediction` values.
 
 A rejected block never changes any stream's state: every check happens
 before anything is written. ``motiond evaluate`` and ``motiond replay``-
@@ -31,7 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,6 +55,13 @@ from motiond.daemon.protocol import (
     shard_of,
 )
 from motiond.errors import ConfigError, SpecError
+from motiond.models.decoding import (
+    RULES,
+    DecoderState,
+    LabelRule,
+    rule_from_dict,
+    window_log_scores,
+)
 from motiond.models.matching import UNKNOWN
 from motiond.models.multistream import MultiStreamPreprocessor
 from motiond.models.recogniser import Recogniser
@@ -84,9 +93,17 @@ class PipelineSettings:
     ----------
     window, hop : int or None
         Window and hop in preprocessed frames; None: the bundle's.
+    rule : str or None
+        The published-label rule, one of :data:`~motiond.models.decoding.RULES`;
+        None: the bundle's (``majority`` for bundles that name none).
     smoothing : int or None
-        Publish the majority label of the last k windows (1: off); None:
-        the bundle's ``smoothing_windows``.
+        Windows of the ``majority`` rule (1: each window's own label) and of
+        ``hysteresis`` (how many in a row a challenger must lead); None: the
+        bundle's.
+    hysteresis_margin : float or None
+        Lead (log-score) of the ``hysteresis`` rule; None: the bundle's.
+    switch_cost : float or None
+        Switching cost (log-score) of the ``forward`` rule; None: the bundle's.
     publish_mode : str
         ``"every"`` window, or only on ``"change"`` of the published label.
     top_k : int
@@ -109,6 +126,9 @@ class PipelineSettings:
     window: int | None = None
     hop: int | None = None
     smoothing: int | None = None
+    rule: str | None = None
+    hysteresis_margin: float | None = None
+    switch_cost: float | None = None
     publish_mode: str = "every"
     top_k: int = 3
     rejection: bool = True
@@ -119,6 +139,12 @@ class PipelineSettings:
     shard_count: int = 1
 
     def __post_init__(self) -> None:
+        if self.rule is not None and self.rule not in RULES:
+            raise ConfigError(f"rule must be one of {RULES}, got {self.rule!r}")
+        for name in ("hysteresis_margin", "switch_cost"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
         if self.publish_mode not in ("every", "change"):
             raise ConfigError(
                 f"publish_mode must be 'every' or 'change', got {self.publish_mode!r}"
@@ -190,7 +216,7 @@ class _Stream:
     first: _First | None = None
     out_seq: int = 0
     last_seen: float = 0.0
-    recent: deque[str] = field(default_factory=deque)
+    decoder: DecoderState | None = None  # the published-label rule's state, from the first window
     published: str | None = None
     since: float | None = None  # time_end of the window that first published `published`
 
@@ -256,7 +282,9 @@ class Pipeline:
                 f"{self.window} frames: frames between windows would never be classified; "
                 "use a hop <= the window"
             )
-        self.smoothing = int(self.settings.smoothing or model.smoothing_windows)
+        self.rule: LabelRule = _label_rule(self.settings, model)
+        # The decoder's states: the classes, then unknown (motiond.models.decoding).
+        self._states: tuple[str, ...] = (*model.classes, UNKNOWN)
         # Per class, the latent space whose invariants a prediction of it reports.
         self._space_index: IntArray = np.array(
             [self._space_of(c) for c in model.classes], dtype=np.intp
@@ -389,7 +417,7 @@ class Pipeline:
         self._prep.open(st.slot, st.rate)
         self._acc.reset(st.slot)
         st.t0 = block.time
-        st.recent.clear()
+        st.decoder = None
         # The published label's run starts over too: its onset would be on the old clock.
         st.published = None
         st.since = None
@@ -604,6 +632,7 @@ class Pipeline:
             return []
         desc = window_descriptors(self.model.spec, sums)
         match = self.model.matcher.match(desc, reject=self.settings.rejection)
+        scores = window_log_scores(match.distances, [lab == UNKNOWN for lab in match.labels])
         inv = window_invariants(sums)
         stats.windows += int(slots.size)
         preds: list[Prediction] = []
@@ -623,7 +652,9 @@ class Pipeline:
         ):
             stream = self._slot_stream[slot]
             st = self._streams[stream]
-            label = self._smooth(st, match.labels[i])
+            if st.decoder is None:
+                st.decoder = self.rule.start(len(self._states))
+            label = self._states[st.decoder.update(scores[i])]
             time_end = st.t0 + end / rate
             if label != st.published:
                 st.since = time_end
@@ -653,32 +684,11 @@ class Pipeline:
 
     def rule_info(self) -> dict[str, Any]:
         """The published-label rule and its parameters (what evaluations report)."""
-        return {"rule": "majority", "windows": self.smoothing}
+        return self.rule.to_dict()
 
     def _space_of(self, label: str) -> int:
         spaces = self.model.spaces
         return spaces.index(label) if label in spaces else 0
-
-    def _smooth(self, st: _Stream, label: str) -> str:
-        k = self.smoothing
-        if k <= 1:
-            return label
-        recent = st.recent
-        recent.append(label)
-        while len(recent) > k:
-            recent.popleft()
-        # A dict, not a Counter: k is small and this runs once per window of every stream.
-        counts: dict[str, int] = {}
-        for lab in recent:
-            counts[lab] = counts.get(lab, 0) + 1
-        best = max(counts.values())
-        # Hysteresis: the published label stays while it ties for the majority.
-        if st.published is not None and counts.get(st.published, 0) == best:
-            return st.published
-        for lab in reversed(recent):
-            if counts[lab] == best:
-                return lab
-        return UNKNOWN
 
     def _project(self, feats: FloatArray, stats: BatchStats) -> FloatArray:
         step = self.settings.batch_max_frames
@@ -710,6 +720,31 @@ class Pipeline:
             preds = self._classify(slots[rows], ends, sums, stats)
         self.close(stream)
         return preds, stats
+
+
+def _label_rule(settings: PipelineSettings, model: Recogniser) -> LabelRule:
+    """The settings' rule, each parameter the setting's, else the bundle's, else its default.
+
+    A bundle names its rule in the manifest's ``label_rule``; one that names
+    none (trained before rules had a choice) publishes the majority of its
+    ``smoothing_windows``, as it always did. Settings of another rule than the
+    one chosen are not used.
+    """
+    base = model.label_rule.to_dict()
+    name = settings.rule or base["rule"]
+    params: dict[str, Any] = dict(base) if name == base["rule"] else {"rule": name}
+    if name == "majority":
+        params.setdefault("windows", model.smoothing_windows)
+    if settings.smoothing is not None and name in ("majority", "hysteresis"):
+        params["windows"] = int(settings.smoothing)
+    if settings.hysteresis_margin is not None and name == "hysteresis":
+        params["margin"] = float(settings.hysteresis_margin)
+    if settings.switch_cost is not None and name == "forward":
+        params["switch_cost"] = float(settings.switch_cost)
+    try:
+        return rule_from_dict(params)
+    except SpecError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 class _Parts:

@@ -20,8 +20,9 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import ArrayLike
 
-from motiond.errors import BundleError, MotiondError
+from motiond.errors import BundleError, MotiondError, SpecError
 from motiond.models.bundle import npz_to_arrays, read_bundle
+from motiond.models.decoding import LabelRule, MajorityRule, rule_from_dict
 from motiond.models.matching import PrototypeMatcher
 from motiond.models.preprocess import Preprocessor
 from motiond.models.projection import load_session, run_projection, session_metadata
@@ -103,6 +104,28 @@ class Recogniser:
         return int(self.manifest.get("smoothing_windows", 1))
 
     @property
+    def label_rule(self) -> LabelRule:
+        """The published-label rule the bundle names (manifest ``label_rule``).
+
+        A bundle that names none (trained before the rule was a choice)
+        publishes the majority of its last ``smoothing_windows`` windows.
+
+        Raises
+        ------
+        BundleError
+            A ``label_rule`` that names no known rule or bad parameters.
+        """
+        spec = self.manifest.get("label_rule")
+        if spec is None:
+            return MajorityRule(self.smoothing_windows)
+        try:
+            if not isinstance(spec, Mapping):
+                raise SpecError(f"expected a map with a 'rule' key, got {spec!r}")
+            return rule_from_dict(spec)
+        except SpecError as exc:
+            raise BundleError(f"{self.name}: manifest.json label_rule: {exc}") from None
+
+    @property
     def n_latent(self) -> int:
         """Q."""
         return int(self.manifest["latent_dims"])
@@ -180,7 +203,7 @@ def recogniser_from_files(
             f"prototypes have {matcher.prototypes_.shape[1]} columns, the feature spec "
             f"and {len(spaces)} latent spaces give {width}",
         )
-    return Recogniser(
+    model = Recogniser(
         name=str(manifest.get("name") or root.name),
         version=str(manifest.get("model_version", "1")),
         sha256=sha256,
@@ -192,6 +215,8 @@ def recogniser_from_files(
         input_rate=input_rate,
         manifest=manifest,
     )
+    model.label_rule  # noqa: B018 - a bad label_rule fails the load, not the first window
+    return model
 
 
 def load_recogniser(path: str | Path, *, intra_op_threads: int = 1) -> Recogniser:

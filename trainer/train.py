@@ -44,8 +44,9 @@ from typing import Any
 import numpy as np
 
 from motiond import __version__
-from motiond.errors import ConfigError
+from motiond.errors import ConfigError, SpecError
 from motiond.models.bundle import arrays_to_npz, write_bundle
+from motiond.models.decoding import RULES, rule_from_dict
 from motiond.models.matching import PrototypeMatcher
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
@@ -111,9 +112,18 @@ class TrainConfig:
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
     smoothing_windows : int
-        The published label is the majority of a stream's last k windows
+        Windows of the ``majority`` rule (the published label is the
+        majority of a stream's last k; 1: none) and of ``hysteresis``
         (recorded in the manifest; ``serve`` and ``evaluate`` use it unless
-        told otherwise; 1: none).
+        told otherwise).
+    label_rule : str
+        The published-label rule recorded in the manifest
+        (:mod:`motiond.models.decoding`): ``majority``, ``hysteresis`` or
+        ``forward``.
+    hysteresis_margin : float
+        The ``hysteresis`` rule's lead (log-score).
+    switch_cost : float
+        The ``forward`` rule's switching cost (log-score).
     seed : int
         Segment selection seed.
     root_joint : str
@@ -141,6 +151,9 @@ class TrainConfig:
     projection_centres: int = PROJECTION_CENTRES
     rejection_k: float = 5.0
     smoothing_windows: int = 5
+    label_rule: str = "majority"
+    hysteresis_margin: float = 1.0
+    switch_cost: float = 4.0
     seed: int = 0
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
@@ -180,6 +193,12 @@ class TrainConfig:
             low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        if self.label_rule not in RULES:
+            raise ConfigError(f"label_rule must be one of {RULES}, got {self.label_rule!r}")
+        try:
+            rule_from_dict(self.label_rule_spec())
+        except SpecError as exc:
+            raise ConfigError(f"label_rule {self.label_rule!r}: {exc}") from None
         k = self.rejection_k
         if isinstance(k, bool) or not isinstance(k, int | float) or not np.isfinite(k) or k < 0:
             # Checked here, not only by the matcher after minutes of fits.
@@ -192,6 +211,15 @@ class TrainConfig:
                 f"{self.window_seconds}: frames between windows would never be classified "
                 "(and serve would refuse the bundle); use a hop <= the window"
             )
+
+    def label_rule_spec(self) -> dict[str, Any]:
+        """The manifest's ``label_rule``: the rule and its own parameters."""
+        every: dict[str, dict[str, Any]] = {
+            "majority": {"windows": self.smoothing_windows},
+            "hysteresis": {"margin": self.hysteresis_margin, "windows": self.smoothing_windows},
+            "forward": {"switch_cost": self.switch_cost},
+        }
+        return {"rule": self.label_rule, **every[self.label_rule]}
 
     @property
     def window_frames(self) -> int:
@@ -436,6 +464,7 @@ def train(
         "features": spec.to_dict(),
         "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
         "smoothing_windows": cfg.smoothing_windows,
+        "label_rule": cfg.label_rule_spec(),
         "training": {
             "files": [str(it) for it in items],
             "n_files": len(items),

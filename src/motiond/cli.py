@@ -57,6 +57,27 @@ def _curve_client(args: argparse.Namespace) -> CurveClient | None:
     return load_curve_client(args.curve_server_key, args.curve_client_key)
 
 
+def _add_rule_arguments(p: argparse.ArgumentParser, default: str) -> None:
+    """``--rule``, ``--hysteresis-margin``, ``--switch-cost`` of train and evaluate."""
+    p.add_argument(
+        "--rule",
+        choices=("majority", "hysteresis", "forward"),
+        help=f"the published-label rule ({default})",
+    )
+    p.add_argument(
+        "--hysteresis-margin",
+        type=float,
+        metavar="M",
+        help=f"hysteresis: the lead (log-score) a new label needs ({default})",
+    )
+    p.add_argument(
+        "--switch-cost",
+        type=float,
+        metavar="C",
+        help=f"forward: the log-score a change of label costs ({default})",
+    )
+
+
 def _train_config(args: argparse.Namespace) -> Any:
     from motiond.trainer.train import TrainConfig
 
@@ -69,6 +90,9 @@ def _train_config(args: argparse.Namespace) -> Any:
         "hop_seconds": args.hop,
         "rejection_k": args.rejection_k,
         "smoothing_windows": args.smoothing,
+        "label_rule": args.rule,
+        "hysteresis_margin": args.hysteresis_margin,
+        "switch_cost": args.switch_cost,
         "projection_centres": args.centres,
         "root_joint": args.root_joint,
         "name": args.name,
@@ -144,7 +168,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     model = load_recogniser(args.model)
     items = find_labelled(args.data, args.labels, classes=_split_classes(args.classes))
     settings = PipelineSettings(
-        max_streams=len(items) + 1, rejection=not args.no_rejection, smoothing=args.smoothing
+        max_streams=len(items) + 1,
+        rejection=not args.no_rejection,
+        smoothing=args.smoothing,
+        rule=args.rule,
+        hysteresis_margin=args.hysteresis_margin,
+        switch_cost=args.switch_cost,
     )
     if args.continuous:
         from motiond.trainer.continuous import evaluate_continuous
@@ -299,8 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoothing",
         type=int,
         metavar="K",
-        help="recommended smoothing: majority of a stream's last K windows (5)",
+        help="windows of the majority rule, or in a row for hysteresis (5)",
     )
+    _add_rule_arguments(p, "recorded in the manifest")
     p.add_argument(
         "--centres",
         type=int,
@@ -354,8 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoothing",
         type=int,
         metavar="K",
-        help="majority of the last K windows (default: the bundle's; 1: none)",
+        help="windows of the majority rule, or in a row for hysteresis (default: the bundle's)",
     )
+    _add_rule_arguments(p, "default: the bundle's")
     p.set_defaults(run=_cmd_evaluate)
 
     p = sub.add_parser(

@@ -9,11 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from motiond.daemon.events import Prediction
-from motiond.daemon.pipeline import Pipeline, PipelineSettings, _Stream
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import (
     CHANNELS_MISMATCH,
     OUT_OF_ORDER,
@@ -26,6 +24,14 @@ from motiond.daemon.protocol import (
 )
 from motiond.errors import ConfigError
 from motiond.io.loader import load_motion
+from motiond.models.decoding import (
+    ForwardRule,
+    HysteresisRule,
+    LabelRule,
+    MajorityRule,
+    decode,
+    window_log_scores,
+)
 from motiond.models.motion import Motion
 from motiond.models.recogniser import Recogniser, load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
@@ -300,38 +306,70 @@ def test_since_is_the_onset_of_the_published_label(
     ]
 
 
-def _reference_smoothing(labels: list[str], k: int) -> list[str]:
-    """Majority of the last k; the published label stays while it ties; else the latest tied."""
-    out: list[str] = []
-    for i in range(len(labels)):
-        recent = labels[max(0, i - k + 1) : i + 1]
-        counts = Counter(recent)
-        best = max(counts.values())
-        if out and counts[out[-1]] == best:
-            out.append(out[-1])
-        else:
-            out.append(next(lab for lab in reversed(recent) if counts[lab] == best))
-    return out
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.sampled_from(["walk", "run", "sit", "unknown"]), max_size=40), st.integers(1, 7))
-def test_smoothing_is_the_majority_with_hysteresis(
-    model: Recogniser, labels: list[str], k: int
+@pytest.mark.parametrize(
+    "rule", [MajorityRule(3), MajorityRule(1), HysteresisRule(0.5, 2), ForwardRule(2.0)]
+)
+def test_the_published_label_is_the_rule_over_the_windows_scores(
+    model: Recogniser, motions: dict[str, Motion], rule: LabelRule
 ) -> None:
-    pipe = Pipeline(model, PipelineSettings(smoothing=k))
-    st_ = _Stream(slot=0, next_seq=0, rate=120.0, columns=None, width=1, t0=0.0)
-    got = []
-    for label in labels:
-        st_.published = pipe._smooth(st_, label)
-        got.append(st_.published)
-    assert got == _reference_smoothing(labels, k)
+    frames = np.concatenate(
+        [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
+    )
+    name = rule.to_dict()["rule"]
+    cfg = PipelineSettings(
+        rule=name,
+        smoothing=getattr(rule, "windows", None),
+        hysteresis_margin=getattr(rule, "margin", None),
+        switch_cost=getattr(rule, "switch_cost", None),
+        top_k=len(model.classes),
+    )
+    pipe = Pipeline(model, cfg)
+    assert pipe.rule == rule
+    preds = _feed(pipe, "x", frames)
+    # The windows' evidence, rebuilt from what each prediction says.
+    distances = np.array([[dict(p.top)[c] for c in model.classes] for p in preds])
+    nearest = distances.argmin(axis=1)
+    rejected = distances[np.arange(len(preds)), nearest] > model.matcher.thresholds_[nearest]
+    states = (*model.classes, "unknown")
+    want = [states[i] for i in decode(rule, window_log_scores(distances, rejected))]
+    assert [p.label for p in preds] == want
+    assert len(set(want)) >= 2
 
 
-def test_smoothing_defaults_to_the_bundles(model: Recogniser) -> None:
+def test_the_rule_defaults_to_the_bundles(model: Recogniser) -> None:
     assert model.smoothing_windows == 5
-    assert Pipeline(model).smoothing == 5
-    assert Pipeline(model, UNSMOOTHED).smoothing == 1
+    assert model.label_rule == MajorityRule(5)
+    assert Pipeline(model).rule == MajorityRule(5)
+    assert Pipeline(model, UNSMOOTHED).rule == MajorityRule(1)
+    assert Pipeline(model, PipelineSettings(rule="forward")).rule == ForwardRule()
+    assert Pipeline(model, PipelineSettings(rule="hysteresis", smoothing=3)).rule == (
+        HysteresisRule(windows=3)
+    )
+    # Settings of another rule than the one chosen are not used.
+    assert Pipeline(model, PipelineSettings(switch_cost=9.0)).rule == MajorityRule(5)
+    forward = replace(model, manifest={**model.manifest, "label_rule": ForwardRule(6.0).to_dict()})
+    assert Pipeline(forward).rule == ForwardRule(6.0)
+    assert Pipeline(forward, PipelineSettings(switch_cost=1.5)).rule == ForwardRule(1.5)
+    assert Pipeline(forward, PipelineSettings(rule="majority")).rule == MajorityRule(5)
+    # A bundle trained before the rule was a choice: the majority of its smoothing_windows.
+    old = {k: v for k, v in model.manifest.items() if k != "label_rule"}
+    assert Pipeline(replace(model, manifest={**old, "smoothing_windows": 3})).rule == (
+        MajorityRule(3)
+    )
+    with pytest.raises(ConfigError, match="rule must be one of"):
+        PipelineSettings(rule="vote")
+    with pytest.raises(ConfigError, match="switch_cost"):
+        PipelineSettings(switch_cost=-1.0)
+
+
+def test_a_stream_of_rejected_windows_publishes_unknown_under_every_rule(
+    model: Recogniser,
+) -> None:
+    frames = np.zeros((200, len(model.channels)), dtype=np.float32)
+    for rule in ("majority", "hysteresis", "forward"):
+        preds = _feed(Pipeline(model, PipelineSettings(rule=rule)), "x", frames)
+        assert preds
+        assert {p.label for p in preds} == {"unknown"}, rule
 
 
 def test_window_must_match_the_bundle(model: Recogniser) -> None:

@@ -313,3 +313,24 @@ def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> Non
     crossing = whole[(starts < 80) & (starts + w > 80)]
     assert crossing.shape[0] > 0
     assert model.matcher.class_distances(crossing).min() > 0.05
+
+
+def test_the_label_rule_is_recorded_in_the_manifest_and_checked(tiny_bundle: Path) -> None:
+    model = load_recogniser(tiny_bundle)
+    assert model.manifest["label_rule"] == {"rule": "majority", "windows": 5}
+    assert TrainConfig(label_rule="forward", switch_cost=3.0).label_rule_spec() == {
+        "rule": "forward",
+        "switch_cost": 3.0,
+    }
+    assert TrainConfig(label_rule="hysteresis", smoothing_windows=2).label_rule_spec() == {
+        "rule": "hysteresis",
+        "margin": 1.0,
+        "windows": 2,
+    }
+    with pytest.raises(ConfigError, match="label_rule must be one of"):
+        TrainConfig(label_rule="vote")
+    with pytest.raises(ConfigError, match="switch_cost"):
+        TrainConfig(label_rule="forward", switch_cost=-1.0)
+    broken = replace(model, manifest={**model.manifest, "label_rule": {"rule": "vote"}})
+    with pytest.raises(BundleError, match="label_rule: label rule must be one of"):
+        broken.label_rule  # noqa: B018
