@@ -38,6 +38,7 @@ def pipeline_settings(config: DaemonConfig, model: Recogniser) -> PipelineSettin
         smoothing=config.smoothing_windows,
         rule=config.label_rule,
         hysteresis_margin=config.hysteresis_margin,
+        hysteresis_windows=config.hysteresis_windows,
         switch_cost=config.switch_cost,
         publish_mode=config.publish_mode,
         top_k=config.top_k,

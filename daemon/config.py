@@ -198,8 +198,7 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         "smoothing_windows",
         int,
         None,
-        "windows of the majority rule (1: each window's own label), or how many in a row "
-        "a new label must lead for under hysteresis",
+        "majority rule: publish the majority label of a stream's last k windows (1: off)",
         minimum=1,
     ),
     Setting(
@@ -208,6 +207,13 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         None,
         "hysteresis rule: the lead (log-score) a new label needs",
         minimum=0,
+    ),
+    Setting(
+        "hysteresis_windows",
+        int,
+        None,
+        "hysteresis rule: in how many windows in a row a new label must lead",
+        minimum=1,
     ),
     Setting(
         "switch_cost",
@@ -327,6 +333,7 @@ class DaemonConfig:
     label_rule: str | None
     smoothing_windows: int | None
     hysteresis_margin: float | None
+    hysteresis_windows: int | None
     switch_cost: float | None
     publish_mode: str
     top_k: int

@@ -97,11 +97,13 @@ class PipelineSettings:
         The published-label rule, one of :data:`~motiond.models.decoding.RULES`;
         None: the bundle's (``majority`` for bundles that name none).
     smoothing : int or None
-        Windows of the ``majority`` rule (1: each window's own label) and of
-        ``hysteresis`` (how many in a row a challenger must lead); None: the
-        bundle's.
+        Windows of the ``majority`` rule (1: each window's own label); None:
+        the bundle's.
     hysteresis_margin : float or None
         Lead (log-score) of the ``hysteresis`` rule; None: the bundle's.
+    hysteresis_windows : int or None
+        Windows in a row the ``hysteresis`` rule's challenger must lead;
+        None: the bundle's.
     switch_cost : float or None
         Switching cost (log-score) of the ``forward`` rule; None: the bundle's.
     publish_mode : str
@@ -128,6 +130,7 @@ class PipelineSettings:
     smoothing: int | None = None
     rule: str | None = None
     hysteresis_margin: float | None = None
+    hysteresis_windows: int | None = None
     switch_cost: float | None = None
     publish_mode: str = "every"
     top_k: int = 3
@@ -149,7 +152,7 @@ class PipelineSettings:
             raise ConfigError(
                 f"publish_mode must be 'every' or 'change', got {self.publish_mode!r}"
             )
-        for name in ("smoothing", "top_k", "max_streams", "batch_max_frames"):
+        for name in ("smoothing", "hysteresis_windows", "top_k", "max_streams", "batch_max_frames"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.stream_ttl <= 0:
@@ -735,8 +738,10 @@ def _label_rule(settings: PipelineSettings, model: Recogniser) -> LabelRule:
     params: dict[str, Any] = dict(base) if name == base["rule"] else {"rule": name}
     if name == "majority":
         params.setdefault("windows", model.smoothing_windows)
-    if settings.smoothing is not None and name in ("majority", "hysteresis"):
+    if settings.smoothing is not None and name == "majority":
         params["windows"] = int(settings.smoothing)
+    if settings.hysteresis_windows is not None and name == "hysteresis":
+        params["windows"] = int(settings.hysteresis_windows)
     if settings.hysteresis_margin is not None and name == "hysteresis":
         params["margin"] = float(settings.hysteresis_margin)
     if settings.switch_cost is not None and name == "forward":

@@ -35,7 +35,7 @@ if [ ! -f "$WORK/bundle/manifest.json" ]; then
     --jobs 2 --name cmu-demo --overwrite
 else
   echo "== reusing $WORK/bundle (delete it to retrain)"
-  "$BIN/motiond" inspect "$WORK/bundle" | head -n 7
+  "$BIN/motiond" inspect "$WORK/bundle" | head -n 8
 fi
 
 INGEST=tcp://127.0.0.1:15555
@@ -50,7 +50,7 @@ sleep 3
 files=""
 for f in $HELD; do files="$files $CMU/$f"; done
 echo "== replaying the held-back trials as live streams held-0..held-5 (true classes: walk run jump golf karate sit);"
-echo "   the daemon publishes a stream's label when it changes (the majority of its last 5 windows, the bundle's smoothing)"
+echo "   the daemon publishes a stream's label when it changes (the bundle's label rule), with its onset (since)"
 "$BIN/motiond" watch --from "$PUBLISH" --timeout 40 &
 WATCH=$!
 sleep 1

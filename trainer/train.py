@@ -113,15 +113,16 @@ class TrainConfig:
         Thresholds at mean + k std of the calibration distances.
     smoothing_windows : int
         Windows of the ``majority`` rule (the published label is the
-        majority of a stream's last k; 1: none) and of ``hysteresis``
-        (recorded in the manifest; ``serve`` and ``evaluate`` use it unless
-        told otherwise).
+        majority of a stream's last k; 1: none; recorded in the manifest).
     label_rule : str
         The published-label rule recorded in the manifest
         (:mod:`motiond.models.decoding`): ``majority``, ``hysteresis`` or
         ``forward``.
     hysteresis_margin : float
         The ``hysteresis`` rule's lead (log-score).
+    hysteresis_windows : int
+        In how many windows in a row the ``hysteresis`` rule's new label
+        must lead.
     switch_cost : float
         The ``forward`` rule's switching cost (log-score).
     seed : int
@@ -151,8 +152,9 @@ class TrainConfig:
     projection_centres: int = PROJECTION_CENTRES
     rejection_k: float = 5.0
     smoothing_windows: int = 5
-    label_rule: str = "majority"
+    label_rule: str = "hysteresis"
     hysteresis_margin: float = 1.0
+    hysteresis_windows: int = 2
     switch_cost: float = 4.0
     seed: int = 0
     root_joint: str = "root"
@@ -187,7 +189,14 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        counts = ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows", "projection_centres")
+        counts = (
+            "max_frames",
+            "gpdm_rounds",
+            "n_jobs",
+            "smoothing_windows",
+            "hysteresis_windows",
+            "projection_centres",
+        )
         for name in counts:
             v = getattr(self, name)
             low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
@@ -216,7 +225,7 @@ class TrainConfig:
         """The manifest's ``label_rule``: the rule and its own parameters."""
         every: dict[str, dict[str, Any]] = {
             "majority": {"windows": self.smoothing_windows},
-            "hysteresis": {"margin": self.hysteresis_margin, "windows": self.smoothing_windows},
+            "hysteresis": {"margin": self.hysteresis_margin, "windows": self.hysteresis_windows},
             "forward": {"switch_cost": self.switch_cost},
         }
         return {"rule": self.label_rule, **every[self.label_rule]}
@@ -562,6 +571,12 @@ def train_bundle(
     return trained
 
 
+def _format_rule(m: Mapping[str, Any]) -> str:
+    rule = m.get("label_rule") or {"rule": "majority", "windows": m.get("smoothing_windows", 1)}
+    params = ", ".join(f"{k} {v}" for k, v in rule.items() if k != "rule")
+    return f"label rule {rule.get('rule')} ({params})"
+
+
 def format_manifest(manifest: Mapping[str, Any]) -> str:
     """``motiond inspect``: the manifest in human form."""
     m = manifest
@@ -581,6 +596,7 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         f"features at {m.get('frame_rate')} Hz",
         f"window      {m['window']['seconds']} s = {m['window']['frames']} frames, "
         f"hop {m['hop']['seconds']} s = {m['hop']['frames']} frames",
+        f"published   {_format_rule(m)}",
         f"training    {tr.get('n_files')} files, {tr.get('frames')} frames, "
         f"{tr.get('prototypes')} prototypes",
         "",

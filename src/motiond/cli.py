@@ -58,7 +58,7 @@ def _curve_client(args: argparse.Namespace) -> CurveClient | None:
 
 
 def _add_rule_arguments(p: argparse.ArgumentParser, default: str) -> None:
-    """``--rule``, ``--hysteresis-margin``, ``--switch-cost`` of train and evaluate."""
+    """``--rule``, ``--hysteresis-margin``/``-windows``, ``--switch-cost`` of train, evaluate."""
     p.add_argument(
         "--rule",
         choices=("majority", "hysteresis", "forward"),
@@ -69,6 +69,12 @@ def _add_rule_arguments(p: argparse.ArgumentParser, default: str) -> None:
         type=float,
         metavar="M",
         help=f"hysteresis: the lead (log-score) a new label needs ({default})",
+    )
+    p.add_argument(
+        "--hysteresis-windows",
+        type=int,
+        metavar="K",
+        help=f"hysteresis: in how many windows in a row a new label must lead ({default})",
     )
     p.add_argument(
         "--switch-cost",
@@ -92,6 +98,7 @@ def _train_config(args: argparse.Namespace) -> Any:
         "smoothing_windows": args.smoothing,
         "label_rule": args.rule,
         "hysteresis_margin": args.hysteresis_margin,
+        "hysteresis_windows": args.hysteresis_windows,
         "switch_cost": args.switch_cost,
         "projection_centres": args.centres,
         "root_joint": args.root_joint,
@@ -173,6 +180,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         smoothing=args.smoothing,
         rule=args.rule,
         hysteresis_margin=args.hysteresis_margin,
+        hysteresis_windows=args.hysteresis_windows,
         switch_cost=args.switch_cost,
     )
     if args.continuous:
@@ -328,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoothing",
         type=int,
         metavar="K",
-        help="windows of the majority rule, or in a row for hysteresis (5)",
+        help="windows of the majority rule (5)",
     )
     _add_rule_arguments(p, "recorded in the manifest")
     p.add_argument(
@@ -384,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoothing",
         type=int,
         metavar="K",
-        help="windows of the majority rule, or in a row for hysteresis (default: the bundle's)",
+        help="windows of the majority rule (default: the bundle's; 1: none)",
     )
     _add_rule_arguments(p, "default: the bundle's")
     p.set_defaults(run=_cmd_evaluate)

@@ -39,7 +39,7 @@ from motiond.models.recognition import window_descriptors, window_sums
 pytestmark = pytest.mark.data
 
 #: The window's own label: batch comparisons need it (the bundle smooths by default).
-UNSMOOTHED = PipelineSettings(smoothing=1)
+UNSMOOTHED = PipelineSettings(rule="majority", smoothing=1)
 
 
 @pytest.fixture(scope="module")
@@ -271,14 +271,12 @@ def test_smoothing_and_publish_on_change(model: Recogniser, motions: dict[str, M
         [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
     )
     every = _feed(Pipeline(model, UNSMOOTHED), "x", frames)
-    changes = _feed(
-        Pipeline(model, PipelineSettings(smoothing=1, publish_mode="change")), "x", frames
-    )
+    changes = _feed(Pipeline(model, replace(UNSMOOTHED, publish_mode="change")), "x", frames)
     labels = [p.label for p in every]
     runs = [lab for i, lab in enumerate(labels) if i == 0 or lab != labels[i - 1]]
     assert [p.label for p in changes] == runs
     assert [p.seq for p in changes] == list(range(len(changes)))
-    smooth = _feed(Pipeline(model, PipelineSettings(smoothing=5)), "x", frames)
+    smooth = _feed(Pipeline(model, PipelineSettings(rule="majority", smoothing=5)), "x", frames)
     flips = sum(a.label != b.label for a, b in itertools.pairwise(smooth))
     raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
     assert flips <= raw_flips
@@ -291,7 +289,7 @@ def test_since_is_the_onset_of_the_published_label(
     frames = np.concatenate(
         [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
     )
-    every = _feed(Pipeline(model, PipelineSettings(smoothing=3)), "x", frames)
+    every = _feed(Pipeline(model, PipelineSettings(rule="majority", smoothing=3)), "x", frames)
     onset = None
     for i, p in enumerate(every):
         if i == 0 or p.label != every[i - 1].label:
@@ -299,7 +297,9 @@ def test_since_is_the_onset_of_the_published_label(
         assert p.since == onset
     assert len({p.since for p in every}) >= 2  # the label did change
     changes = _feed(
-        Pipeline(model, PipelineSettings(smoothing=3, publish_mode="change")), "x", frames
+        Pipeline(model, PipelineSettings(rule="majority", smoothing=3, publish_mode="change")),
+        "x",
+        frames,
     )
     assert [(p.label, p.since) for p in changes] == [
         (p.label, p.time_end) for i, p in enumerate(every) if p.since == p.time_end
@@ -318,7 +318,8 @@ def test_the_published_label_is_the_rule_over_the_windows_scores(
     name = rule.to_dict()["rule"]
     cfg = PipelineSettings(
         rule=name,
-        smoothing=getattr(rule, "windows", None),
+        smoothing=getattr(rule, "windows", None) if name == "majority" else None,
+        hysteresis_windows=getattr(rule, "windows", None) if name == "hysteresis" else None,
         hysteresis_margin=getattr(rule, "margin", None),
         switch_cost=getattr(rule, "switch_cost", None),
         top_k=len(model.classes),
@@ -337,16 +338,18 @@ def test_the_published_label_is_the_rule_over_the_windows_scores(
 
 
 def test_the_rule_defaults_to_the_bundles(model: Recogniser) -> None:
+    # The tiny bundle was trained with the defaults: hysteresis, a lead of 1.0 in 2 windows.
     assert model.smoothing_windows == 5
-    assert model.label_rule == MajorityRule(5)
-    assert Pipeline(model).rule == MajorityRule(5)
+    assert model.label_rule == HysteresisRule(1.0, 2)
+    assert Pipeline(model).rule == HysteresisRule(1.0, 2)
     assert Pipeline(model, UNSMOOTHED).rule == MajorityRule(1)
+    assert Pipeline(model, PipelineSettings(rule="majority")).rule == MajorityRule(5)
     assert Pipeline(model, PipelineSettings(rule="forward")).rule == ForwardRule()
-    assert Pipeline(model, PipelineSettings(rule="hysteresis", smoothing=3)).rule == (
-        HysteresisRule(windows=3)
-    )
+    assert Pipeline(model, PipelineSettings(hysteresis_windows=3)).rule == (HysteresisRule(1.0, 3))
     # Settings of another rule than the one chosen are not used.
-    assert Pipeline(model, PipelineSettings(switch_cost=9.0)).rule == MajorityRule(5)
+    assert Pipeline(model, PipelineSettings(switch_cost=9.0, smoothing=2)).rule == (
+        HysteresisRule(1.0, 2)
+    )
     forward = replace(model, manifest={**model.manifest, "label_rule": ForwardRule(6.0).to_dict()})
     assert Pipeline(forward).rule == ForwardRule(6.0)
     assert Pipeline(forward, PipelineSettings(switch_cost=1.5)).rule == ForwardRule(1.5)
@@ -527,9 +530,7 @@ def test_inference_in_chunks_of_batch_max_frames_changes_nothing(
 ) -> None:
     block = [FrameBlock("w", 0, 0.0, _model_frames(model, motions["walk"])[:600], None, None)]
     want, _, _ = Pipeline(model, UNSMOOTHED).process(block)
-    got, _, stats = Pipeline(model, PipelineSettings(smoothing=1, batch_max_frames=7)).process(
-        block
-    )
+    got, _, stats = Pipeline(model, replace(UNSMOOTHED, batch_max_frames=7)).process(block)
     assert max(stats.inference_frames) <= 7 < sum(stats.inference_frames)
     assert len(want) > 3
     assert [(p.frames, p.label) for p in got] == [(p.frames, p.label) for p in want]
@@ -541,7 +542,7 @@ def test_a_gap_also_forgets_the_smoothing_history(
 ) -> None:
     walk = _model_frames(model, motions["walk"])
     sit = _model_frames(model, motions["sit"])
-    smoothed = PipelineSettings(smoothing=5)
+    smoothed = PipelineSettings(rule="majority", smoothing=5)
     pipe = Pipeline(model, smoothed)
     before = _run(pipe, _blocks("x", walk, 30))
     after = _run(pipe, _blocks("x", sit, 30, seq0=1000, t0=100.0))  # a gap in seq

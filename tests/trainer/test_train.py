@@ -317,16 +317,17 @@ def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> Non
 
 def test_the_label_rule_is_recorded_in_the_manifest_and_checked(tiny_bundle: Path) -> None:
     model = load_recogniser(tiny_bundle)
-    assert model.manifest["label_rule"] == {"rule": "majority", "windows": 5}
+    assert model.manifest["label_rule"] == {"rule": "hysteresis", "margin": 1.0, "windows": 2}
     assert TrainConfig(label_rule="forward", switch_cost=3.0).label_rule_spec() == {
         "rule": "forward",
         "switch_cost": 3.0,
     }
-    assert TrainConfig(label_rule="hysteresis", smoothing_windows=2).label_rule_spec() == {
-        "rule": "hysteresis",
-        "margin": 1.0,
-        "windows": 2,
+    assert TrainConfig(label_rule="majority", smoothing_windows=3).label_rule_spec() == {
+        "rule": "majority",
+        "windows": 3,
     }
+    with pytest.raises(ConfigError, match="hysteresis_windows"):
+        TrainConfig(hysteresis_windows=0)
     with pytest.raises(ConfigError, match="label_rule must be one of"):
         TrainConfig(label_rule="vote")
     with pytest.raises(ConfigError, match="switch_cost"):
