@@ -44,8 +44,9 @@ from typing import Any
 import numpy as np
 
 from motiond import __version__
-from motiond.errors import ConfigError
+from motiond.errors import ConfigError, SpecError
 from motiond.models.bundle import arrays_to_npz, write_bundle
+from motiond.models.decoding import RULES, rule_from_dict
 from motiond.models.matching import PrototypeMatcher
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
@@ -62,7 +63,7 @@ from motiond.models.recognition import DescriptorSpec, window_descriptors, windo
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.labelled import LabelledFile
+from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
 
 __all__ = [
@@ -111,9 +112,19 @@ class TrainConfig:
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
     smoothing_windows : int
-        The published label is the majority of a stream's last k windows
-        (recorded in the manifest; ``serve`` and ``evaluate`` use it unless
-        told otherwise; 1: none).
+        Windows of the ``majority`` rule (the published label is the
+        majority of a stream's last k; 1: none; recorded in the manifest).
+    label_rule : str
+        The published-label rule recorded in the manifest
+        (:mod:`motiond.models.decoding`): ``majority``, ``hysteresis`` or
+        ``forward``.
+    hysteresis_margin : float
+        The ``hysteresis`` rule's lead (log-score).
+    hysteresis_windows : int
+        In how many windows in a row the ``hysteresis`` rule's new label
+        must lead.
+    switch_cost : float
+        The ``forward`` rule's switching cost (log-score).
     seed : int
         Segment selection seed.
     root_joint : str
@@ -141,6 +152,10 @@ class TrainConfig:
     projection_centres: int = PROJECTION_CENTRES
     rejection_k: float = 5.0
     smoothing_windows: int = 5
+    label_rule: str = "hysteresis"
+    hysteresis_margin: float = 1.0
+    hysteresis_windows: int = 2
+    switch_cost: float = 4.0
     seed: int = 0
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
@@ -174,12 +189,25 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        counts = ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows", "projection_centres")
+        counts = (
+            "max_frames",
+            "gpdm_rounds",
+            "n_jobs",
+            "smoothing_windows",
+            "hysteresis_windows",
+            "projection_centres",
+        )
         for name in counts:
             v = getattr(self, name)
             low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        if self.label_rule not in RULES:
+            raise ConfigError(f"label_rule must be one of {RULES}, got {self.label_rule!r}")
+        try:
+            rule_from_dict(self.label_rule_spec())
+        except SpecError as exc:
+            raise ConfigError(f"label_rule {self.label_rule!r}: {exc}") from None
         k = self.rejection_k
         if isinstance(k, bool) or not isinstance(k, int | float) or not np.isfinite(k) or k < 0:
             # Checked here, not only by the matcher after minutes of fits.
@@ -192,6 +220,15 @@ class TrainConfig:
                 f"{self.window_seconds}: frames between windows would never be classified "
                 "(and serve would refuse the bundle); use a hop <= the window"
             )
+
+    def label_rule_spec(self) -> dict[str, Any]:
+        """The manifest's ``label_rule``: the rule and its own parameters."""
+        every: dict[str, dict[str, Any]] = {
+            "majority": {"windows": self.smoothing_windows},
+            "hysteresis": {"margin": self.hysteresis_margin, "windows": self.hysteresis_windows},
+            "forward": {"switch_cost": self.switch_cost},
+        }
+        return {"rule": self.label_rule, **every[self.label_rule]}
 
     @property
     def window_frames(self) -> int:
@@ -273,7 +310,7 @@ def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM
     return out
 
 
-def _check_training_data(loaded: Mapping[Path, Motion]) -> None:
+def _check_training_data(loaded: Mapping[LabelledFile, Motion]) -> None:
     """Refuse files that would spoil every class's fit, naming them.
 
     A NaN makes the preprocessing mean NaN (and the first class's fit fail,
@@ -329,7 +366,8 @@ def train(
     items : sequence of LabelledFile
     config : TrainConfig, optional
     motions : mapping of path -> Motion, optional
-        Already loaded motions (others are loaded).
+        Already loaded whole files (others are loaded); an item with a span
+        takes its part of the file.
     model_cache : dict, optional
         Reuse of class GPDMs across calls (cross-validation): keyed by the
         space, its sorted training files and the GPDM settings. A class GPDM
@@ -340,13 +378,13 @@ def train(
     """
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
-    loaded = {it.path: (motions or {}).get(it.path) or it.load() for it in items}
+    loaded = load_items(items, motions)
     _check_training_data(loaded)
-    ordered = [loaded[it.path] for it in items]
+    ordered = [loaded[it] for it in items]
     prep = Preprocessor(
         target_rate=cfg.rate, root_joint=cfg.root_joint, exclude_joints=cfg.exclude_joints
     ).fit(ordered)
-    feats = {it.path: prep.features(loaded[it.path]) for it in items}
+    feats = {it: prep.features(loaded[it]) for it in items}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
         logger.warning(
@@ -371,12 +409,12 @@ def train(
         prep.scale_.tobytes(),  # the reuse below holds for one scale only
     )
     for space, its in by_space.items():
-        key = (space, tuple(sorted(str(it.path) for it in its)), settings_key)
+        key = (space, tuple(sorted(str(it) for it in its)), settings_key)
         keys[space] = key
         if model_cache is not None and key in model_cache:
             models[space] = _recentred(model_cache[key], prep)
         else:
-            need[space] = [(feats[it.path] - prep.mean_) / prep.scale_ for it in its]
+            need[space] = [(feats[it] - prep.mean_) / prep.scale_ for it in its]
     fit_summary: dict[str, dict[str, Any]] = {}
     if need:
         fitted = fit_class_models(
@@ -435,8 +473,9 @@ def train(
         "features": spec.to_dict(),
         "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
         "smoothing_windows": cfg.smoothing_windows,
+        "label_rule": cfg.label_rule_spec(),
         "training": {
-            "files": [str(it.path) for it in items],
+            "files": [str(it) for it in items],
             "n_files": len(items),
             "frames": int(sum(_motion_frames(m) for m in ordered)),
             "feature_frames": int(sum(f.shape[0] for f in feats.values())),
@@ -449,10 +488,10 @@ def train(
     session = load_session(graph)
     rows, labels, groups = [], [], []
     for it in items:
-        lat = run_projection(session, feats[it.path]).astype(np.float64)
+        lat = run_projection(session, feats[it]).astype(np.float64)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
         if sums.moments.shape[0] == 0:
-            logger.warning("%s: shorter than one window; no prototypes from it", it.path)
+            logger.warning("%s: shorter than one window; no prototypes from it", it)
             continue
         rows.append(window_descriptors(spec, sums))
         labels += [it.label] * sums.moments.shape[0]
@@ -472,7 +511,7 @@ def train(
     manifest["training"]["per_class"] = {
         c: {
             "files": sum(it.label == c for it in items),
-            "frames": int(sum(_motion_frames(loaded[it.path]) for it in items if it.label == c)),
+            "frames": int(sum(_motion_frames(loaded[it]) for it in items if it.label == c)),
             "prototypes": labels.count(c),
         }
         for c in classes
@@ -484,7 +523,7 @@ def train(
 def _reduce(
     models: dict[str, GPDM],
     prep: Preprocessor,
-    feats: Mapping[Path, np.ndarray],
+    feats: Mapping[LabelledFile, np.ndarray],
     max_centres: int,
 ) -> tuple[dict[str, GPDM], dict[str, dict[str, Any]]]:
     """Every space's projection on at most ``max_centres`` centres (fitted on all frames)."""
@@ -532,6 +571,12 @@ def train_bundle(
     return trained
 
 
+def _format_rule(m: Mapping[str, Any]) -> str:
+    rule = m.get("label_rule") or {"rule": "majority", "windows": m.get("smoothing_windows", 1)}
+    params = ", ".join(f"{k} {v}" for k, v in rule.items() if k != "rule")
+    return f"label rule {rule.get('rule')} ({params})"
+
+
 def format_manifest(manifest: Mapping[str, Any]) -> str:
     """``motiond inspect``: the manifest in human form."""
     m = manifest
@@ -551,6 +596,7 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         f"features at {m.get('frame_rate')} Hz",
         f"window      {m['window']['seconds']} s = {m['window']['frames']} frames, "
         f"hop {m['hop']['seconds']} s = {m['hop']['frames']} frames",
+        f"published   {_format_rule(m)}",
         f"training    {tr.get('n_files')} files, {tr.get('frames')} frames, "
         f"{tr.get('prototypes')} prototypes",
         "",

@@ -57,6 +57,33 @@ def _curve_client(args: argparse.Namespace) -> CurveClient | None:
     return load_curve_client(args.curve_server_key, args.curve_client_key)
 
 
+def _add_rule_arguments(p: argparse.ArgumentParser, default: str) -> None:
+    """``--rule``, ``--hysteresis-margin``/``-windows``, ``--switch-cost`` of train, evaluate."""
+    p.add_argument(
+        "--rule",
+        choices=("majority", "hysteresis", "forward"),
+        help=f"the published-label rule ({default})",
+    )
+    p.add_argument(
+        "--hysteresis-margin",
+        type=float,
+        metavar="M",
+        help=f"hysteresis: the lead (log-score) a new label needs ({default})",
+    )
+    p.add_argument(
+        "--hysteresis-windows",
+        type=int,
+        metavar="K",
+        help=f"hysteresis: in how many windows in a row a new label must lead ({default})",
+    )
+    p.add_argument(
+        "--switch-cost",
+        type=float,
+        metavar="C",
+        help=f"forward: the log-score a change of label costs ({default})",
+    )
+
+
 def _train_config(args: argparse.Namespace) -> Any:
     from motiond.trainer.train import TrainConfig
 
@@ -69,6 +96,10 @@ def _train_config(args: argparse.Namespace) -> Any:
         "hop_seconds": args.hop,
         "rejection_k": args.rejection_k,
         "smoothing_windows": args.smoothing,
+        "label_rule": args.rule,
+        "hysteresis_margin": args.hysteresis_margin,
+        "hysteresis_windows": args.hysteresis_windows,
+        "switch_cost": args.switch_cost,
         "projection_centres": args.centres,
         "root_joint": args.root_joint,
         "name": args.name,
@@ -144,8 +175,24 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     model = load_recogniser(args.model)
     items = find_labelled(args.data, args.labels, classes=_split_classes(args.classes))
     settings = PipelineSettings(
-        max_streams=len(items) + 1, rejection=not args.no_rejection, smoothing=args.smoothing
+        max_streams=len(items) + 1,
+        rejection=not args.no_rejection,
+        smoothing=args.smoothing,
+        rule=args.rule,
+        hysteresis_margin=args.hysteresis_margin,
+        hysteresis_windows=args.hysteresis_windows,
+        switch_cost=args.switch_cost,
     )
+    if args.continuous:
+        from motiond.trainer.continuous import evaluate_continuous
+
+        cont = evaluate_continuous(model, items, settings=settings)
+        print(cont.dump_json() if args.json else cont.format())
+        if args.plot:
+            from motiond.trainer.plots import plot_timelines
+
+            print(f"wrote {plot_timelines(cont, args.plot)}", file=sys.stderr)
+        return 0
     ev = evaluate(model, items, settings=settings)
     print(ev.dump_json() if args.json else ev.format())
     if args.plot:
@@ -295,8 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoothing",
         type=int,
         metavar="K",
-        help="recommended smoothing: majority of a stream's last K windows (5)",
+        help="windows of the majority rule (5)",
     )
+    _add_rule_arguments(p, "recorded in the manifest")
     p.add_argument(
         "--centres",
         type=int,
@@ -336,14 +384,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_arguments(p)
     p.add_argument("--classes", metavar="A,B,...", help="evaluate only files of these classes")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--plot", metavar="DIR", help="write confusion.png here")
+    p.add_argument(
+        "--plot", metavar="DIR", help="write confusion.png (--continuous: timelines.png) here"
+    )
+    p.add_argument(
+        "--continuous",
+        action="store_true",
+        help="stream each file whole and score the published label over time against its "
+        "spans (frame accuracy, segmental F1, edit score, change latency, flicker)",
+    )
     p.add_argument("--no-rejection", action="store_true", help="never predict unknown")
     p.add_argument(
         "--smoothing",
         type=int,
         metavar="K",
-        help="majority of the last K windows (default: the bundle's; 1: none)",
+        help="windows of the majority rule (default: the bundle's; 1: none)",
     )
+    _add_rule_arguments(p, "default: the bundle's")
     p.set_defaults(run=_cmd_evaluate)
 
     p = sub.add_parser(
