@@ -109,6 +109,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--bc-width-scale", type=float, default=None, help="GPDM setting")
     parser.add_argument(
+        "--crossfit-folds",
+        type=int,
+        default=None,
+        help="held-out fits per class for the prototypes (0: off; default: the training default)",
+    )
+    parser.add_argument(
+        "--crossfit-rounds", type=int, default=None, help="rounds of each held-out fit"
+    )
+    parser.add_argument(
         "--centres",
         default=None,
         help="comma-separated projection_centres values, each a variant of every mode "
@@ -164,6 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             base_mode, n_centres = variants[mode]
             if n_centres is not None:
                 extra["projection_centres"] = n_centres
+            for name in ("crossfit_folds", "crossfit_rounds"):
+                if getattr(args, name) is not None:
+                    extra[name] = getattr(args, name)
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,

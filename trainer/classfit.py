@@ -135,12 +135,13 @@ class _ClassJob:
     label: str
     sequences: tuple[FloatArray, ...]
     gpdm_params: dict[str, Any]
+    init: GPDM | None = None
 
 
 def _fit_class(job: _ClassJob) -> tuple[GPDM, float]:
     """Fit one class's GPDM; module-level so that worker processes can run it."""
     t0 = time.perf_counter()
-    model = GPDM(**job.gpdm_params).fit(list(job.sequences))
+    model = GPDM(**job.gpdm_params).fit(list(job.sequences), init=job.init)
     return model, time.perf_counter() - t0
 
 
@@ -202,6 +203,7 @@ def fit_class_models(
     seed: int = 0,
     n_jobs: int = 1,
     scheduler: str | None = None,
+    inits: Mapping[str, GPDM] | None = None,
 ) -> ClassModels:
     """Fit one GPDM per class on at most ``max_frames`` frames of each class.
 
@@ -226,6 +228,9 @@ def fit_class_models(
         so the result does not depend on ``n_jobs``.
     scheduler : str, optional
         Dask scheduler address instead of local processes.
+    inits : mapping of label -> GPDM, optional
+        Warm starts: a fitted GPDM per label (``GPDM.fit(init=...)``), e.g.
+        the full class model for a fit that holds some trials out.
 
     Returns
     -------
@@ -258,7 +263,8 @@ def fit_class_models(
             seed=seed,
         )
         chosen[label] = segs
-        jobs.append(_ClassJob(label, tuple(take_segments(trials, segs)), params))
+        init = (inits or {}).get(label)
+        jobs.append(_ClassJob(label, tuple(take_segments(trials, segs)), params, init))
         logger.info(
             "class %s: %d of %d frames in %d segments from %d of %d trials",
             label,

@@ -61,6 +61,7 @@ from motiond.models.recogniser import (
 from motiond.models.recognition import DescriptorSpec, window_descriptors, window_sums
 from motiond.trainer.centres import reduce_centres
 from motiond.trainer.classfit import fit_class_models
+from motiond.trainer.crossfit import crossfit_plan
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.labelled import LabelledFile
 from motiond.trainer.onnx_export import build_projection_graph
@@ -122,6 +123,14 @@ class TrainConfig:
     exclude_joints : tuple of str
         Joints left out of the features (default: the CMU hands and toes,
         the paper's 50 DOFs).
+    crossfit_folds : int
+        Most held-out fits per class for the cross-fitted prototypes
+        (:mod:`motiond.trainer.crossfit`; 0: prototypes from the full class
+        models, as before).
+    crossfit_rounds : int
+        Optimisation rounds of each held-out fit, warm-started from the full
+        class model (0: its hyperparameters and latent layout, the
+        back-constraint and reconstruction refitted without the held-out poses).
     n_jobs : int
         Parallel GPDM fits (local processes).
     name : str
@@ -144,6 +153,8 @@ class TrainConfig:
     seed: int = 0
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
+    crossfit_folds: int = 4
+    crossfit_rounds: int = 0
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -174,10 +185,23 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        counts = ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows", "projection_centres")
+        counts = (
+            "max_frames",
+            "gpdm_rounds",
+            "n_jobs",
+            "smoothing_windows",
+            "projection_centres",
+            "crossfit_folds",
+            "crossfit_rounds",
+        )
         for name in counts:
             v = getattr(self, name)
-            low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
+            low = {
+                "n_jobs": -(2**31),
+                "projection_centres": 0,
+                "crossfit_folds": 0,
+                "crossfit_rounds": 0,
+            }.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         k = self.rejection_k
@@ -186,6 +210,10 @@ class TrainConfig:
             raise ConfigError(f"rejection_k must be a finite number >= 0, got {k!r}")
         if self.n_jobs == 0:
             raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
+        if self.crossfit_folds == 1:
+            raise ConfigError(
+                "crossfit_folds must be 0 (off) or >= 2: one fold would hold out every trial"
+            )
         if self.hop_frames > self.window_frames:
             raise ConfigError(
                 f"hop_seconds={self.hop_seconds} is longer than window_seconds="
@@ -250,6 +278,10 @@ class TrainedBundle:
     model : Recogniser
         The in-memory model built from exactly these bytes.
     class_models : dict of space -> GPDM
+    held_out : dict of Path -> dict of space -> GPDM
+        Per training file, the held-out class models its prototypes came from
+        in those spaces (:mod:`motiond.trainer.crossfit`; empty without
+        cross-fitting); the other spaces used ``class_models``.
     seconds : float
         Wall time of training.
     """
@@ -259,6 +291,7 @@ class TrainedBundle:
     model: Recogniser
     class_models: dict[str, GPDM] = field(repr=False)
     seconds: float = 0.0
+    held_out: dict[Path, dict[str, GPDM]] = field(default_factory=dict, repr=False)
 
 
 def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM:
@@ -399,6 +432,9 @@ def train(
             if model_cache is not None:
                 model_cache[keys[space]] = _recentred(fitted.models[space], prep, at_fit=True)
     models = {space: models[space] for space in by_space}
+    held_out, crossfit_summary = _crossfit(
+        by_space, items, models, prep, feats, cfg, gpdm_params, keys, model_cache
+    )
     reductions: dict[str, dict[str, Any]] = {}
     if cfg.projection_centres:
         models, reductions = _reduce(models, prep, feats, cfg.projection_centres)
@@ -442,14 +478,18 @@ def train(
             "feature_frames": int(sum(f.shape[0] for f in feats.values())),
             "fits": fit_summary,
             "centres": reductions,
+            "crossfit": crossfit_summary,
             "config": asdict(cfg),
         },
     }
     # Prototypes through the exported graph: the exact arithmetic the daemon runs.
     session = load_session(graph)
     rows, labels, groups = [], [], []
+    space_index = {space: i for i, space in enumerate(models)}
     for it in items:
         lat = run_projection(session, feats[it.path]).astype(np.float64)
+        for space, model in held_out.get(it.path, {}).items():
+            lat[:, space_index[space]] = model.project((feats[it.path] - prep.mean_) / prep.scale_)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it.path)
@@ -478,7 +518,77 @@ def train(
         for c in classes
     }
     model = recogniser_from_files(Path(cfg.name or "bundle"), manifest, files, sha256="")
-    return TrainedBundle(files, manifest, model, models, time.perf_counter() - t_start)
+    return TrainedBundle(
+        files, manifest, model, models, time.perf_counter() - t_start, held_out=held_out
+    )
+
+
+def _crossfit(
+    by_space: Mapping[str, Sequence[LabelledFile]],
+    items: Sequence[LabelledFile],
+    models: Mapping[str, GPDM],
+    prep: Preprocessor,
+    feats: Mapping[Path, np.ndarray],
+    cfg: TrainConfig,
+    gpdm_params: Mapping[str, Any],
+    keys: Mapping[str, tuple[Any, ...]],
+    model_cache: dict[tuple[Any, ...], GPDM] | None,
+) -> tuple[dict[Path, dict[str, GPDM]], dict[str, Any]]:
+    """The held-out class models that describe each training trial (:mod:`.crossfit`).
+
+    Returns, per training file, the spaces in which its descriptors come from
+    a held-out fit, and that fit (other spaces use the full class model); and
+    the manifest's summary: folds, rounds and the held-out fits per class.
+    """
+    summary: dict[str, Any] = {
+        "folds": cfg.crossfit_folds,
+        "rounds": cfg.crossfit_rounds,
+        "fits": {},
+    }
+    if cfg.mode != "motiond" or not cfg.crossfit_folds:
+        return {}, summary
+    plan = crossfit_plan(by_space, items, cfg.crossfit_folds)
+    params = {**gpdm_params, "n_rounds": cfg.crossfit_rounds}
+    fitted: dict[str, GPDM] = {}
+    need: dict[str, list[np.ndarray]] = {}
+    inits: dict[str, GPDM] = {}
+    cache_keys: dict[str, tuple[Any, ...]] = {}
+    for h in plan:
+        name = f"{h.space}#{h.fold}"
+        # A held-out fit depends on its files and on the full model it starts from.
+        key = ("crossfit", keys[h.space], tuple(sorted(map(str, h.held))), cfg.crossfit_rounds)
+        cache_keys[name] = key
+        if model_cache is not None and key in model_cache:
+            fitted[name] = _recentred(model_cache[key], prep)
+            continue
+        held = set(h.held)
+        need[name] = [
+            (feats[it.path] - prep.mean_) / prep.scale_
+            for it in by_space[h.space]
+            if it.path not in held
+        ]
+        inits[name] = models[h.space]
+    if need:
+        logger.info("fitting %d held-out class models for the prototypes", len(need))
+        out = fit_class_models(
+            need,
+            prep,
+            max_frames=cfg.max_frames,
+            gpdm_params=params,
+            seed=cfg.seed,
+            n_jobs=cfg.n_jobs,
+            inits=inits,
+        )
+        for name in need:
+            fitted[name] = out.models[name]
+            if model_cache is not None:
+                model_cache[cache_keys[name]] = _recentred(out.models[name], prep, at_fit=True)
+    describes: dict[Path, dict[str, GPDM]] = {}
+    for h in plan:
+        summary["fits"][h.space] = summary["fits"].get(h.space, 0) + 1
+        for path in h.describes:
+            describes.setdefault(path, {})[h.space] = fitted[f"{h.space}#{h.fold}"]
+    return describes, summary
 
 
 def _reduce(

@@ -161,22 +161,48 @@ def test_save_load_classify_equals_in_memory(quick: tuple, tmp_path: Path) -> No
     assert [p.distance for p in pa] == [p.distance for p in pb]
 
 
-def test_prototypes_are_the_training_windows_descriptors(quick: tuple) -> None:
-    items, trained = quick
+def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
+    """Distances of a training trial's windows to its own class, latents as train made them."""
     model = trained.model
-    first = items[0]
-    feats = model.preprocessor.features(load_motion(first.path))
-    sums = window_sums(
-        model.project(feats), model.spec.window, trained.manifest["prototype_hop_frames"]
-    )
+    prep = model.preprocessor
+    feats = prep.features(load_motion(item.path))
+    lat = model.project(feats).astype(np.float64)
+    if held_out:
+        for space, gpdm in trained.held_out.get(item.path, {}).items():
+            lat[:, model.spaces.index(space)] = gpdm.project((feats - prep.mean_) / prep.scale_)
+    sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"])
     desc = window_descriptors(model.spec, sums)
-    m = model.matcher
-    z = (desc - m.mean_) / m.scale_
+    assert desc.shape[1] == model.matcher.prototypes_.shape[1]
+    return model.matcher.class_distances(desc)[:, model.matcher.classes_.index(item.label)]
+
+
+def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: tuple) -> None:
+    items, _ = quick
+    trained = train(items[:-1], replace(QUICK, crossfit_folds=0))
+    assert trained.held_out == {}
     # Every window of a training trial is a prototype: distance 0 to its own class.
-    d = m.class_distances(desc)
     # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)
-    np.testing.assert_allclose(d[:, m.classes_.index(first.label)], 0.0, atol=1e-2)
-    assert z.shape[1] == m.prototypes_.shape[1]
+    d = _own_class_distances(trained, items[0], held_out=False)
+    np.testing.assert_allclose(d, 0.0, atol=1e-2)
+
+
+def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick: tuple) -> None:
+    items, trained = quick
+    assert trained.manifest["training"]["crossfit"]["fits"]  # the default cross-fits
+    for item in items[:-1]:
+        spaces = trained.held_out[item.path]
+        assert item.label in spaces  # its own class's space at least
+        prep = trained.model.preprocessor
+        z = (prep.features(load_motion(item.path)) - prep.mean_) / prep.scale_
+        for gpdm in spaces.values():
+            # No pose of the trial is a centre of the held-out fit.
+            d2 = ((z[:, None, :] - (gpdm.bc_centres_ + gpdm.mean_)[None]) ** 2).sum(-1)
+            assert d2.min() > 1e-6
+        np.testing.assert_allclose(
+            _own_class_distances(trained, item, held_out=True), 0.0, atol=1e-2
+        )
+    # Through the full models the same windows are no longer prototypes.
+    assert _own_class_distances(trained, items[0], held_out=False).max() > 0.1
 
 
 def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
@@ -252,15 +278,10 @@ def test_reduced_projection_is_what_the_bundle_runs(quick: tuple) -> None:
         whole = full.class_models[space].project(z)
         rms = np.sqrt(np.mean((got[:, i] - whole) ** 2)) / whole.std()
         assert rms < 0.1, (space, rms)
-    # Prototypes come from the reduced graph: training windows still sit at distance 0.
-    first = items[0]
-    sums = window_sums(
-        model.project(model.preprocessor.features(load_motion(first.path))),
-        model.spec.window,
-        trained.manifest["prototype_hop_frames"],
+    # Prototypes come from the reduced graph (in the spaces no held-out fit describes).
+    np.testing.assert_allclose(
+        _own_class_distances(trained, items[0], held_out=True), 0.0, atol=1e-2
     )
-    d = model.matcher.class_distances(window_descriptors(model.spec, sums))
-    np.testing.assert_allclose(d[:, model.matcher.classes_.index(first.label)], 0.0, atol=1e-2)
     assert trained.manifest["training"]["config"]["projection_centres"] == 30
 
 

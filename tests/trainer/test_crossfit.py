@@ -1,0 +1,63 @@
+"""The held-out folds of the cross-fitted prototypes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from motiond.errors import ConfigError
+from motiond.trainer.crossfit import crossfit_plan
+from motiond.trainer.labelled import LabelledFile
+
+
+def _item(name: str, label: str, subject: str) -> LabelledFile:
+    return LabelledFile(Path(f"{subject}/{name}.amc"), label, subject)
+
+
+ITEMS = [
+    _item("a1", "walk", "A"),
+    _item("a2", "walk", "A"),
+    _item("b1", "walk", "B"),
+    _item("c1", "walk", "C"),
+    _item("a3", "run", "A"),  # subject A also runs
+    _item("g1", "golf", "G"),
+    _item("g2", "golf", "G"),
+    _item("g3", "golf", "G"),
+    _item("k1", "kick", "K"),  # one trial: no fold
+]
+BY_SPACE = {c: [it for it in ITEMS if it.label == c] for c in ("walk", "run", "golf", "kick")}
+
+
+def test_subjects_are_held_out_together_and_described_in_every_class() -> None:
+    plan = crossfit_plan(BY_SPACE, ITEMS, 2)
+    walk = [h for h in plan if h.space == "walk"]
+    # Three subjects dealt to two folds in sorted order: {A, C} and {B}.
+    assert [sorted(p.stem for p in h.held) for h in walk] == [["a1", "a2", "c1"], ["b1"]]
+    # Subject A's run is described in the walk space by the fit without A.
+    assert Path("A/a3.amc") in walk[0].describes
+    assert Path("A/a3.amc") not in walk[1].describes
+
+
+def test_a_single_subject_class_holds_out_trials_and_one_trial_has_no_fold() -> None:
+    plan = crossfit_plan(BY_SPACE, ITEMS, 4)
+    golf = [h for h in plan if h.space == "golf"]
+    assert [h.held for h in golf] == [(Path(f"G/g{i}.amc"),) for i in (1, 2, 3)]
+    assert all(h.describes == h.held for h in golf)
+    assert not [h for h in plan if h.space in ("kick", "run")]  # one trial, one subject
+
+
+def test_every_trial_is_described_at_most_once_per_space() -> None:
+    plan = crossfit_plan(BY_SPACE, ITEMS, 3)
+    seen: set[tuple[str, Path]] = set()
+    for h in plan:
+        for p in h.describes:
+            assert (h.space, p) not in seen
+            seen.add((h.space, p))
+        assert set(h.held) <= set(h.describes)
+
+
+@pytest.mark.parametrize("bad", [0, 1, 2.5, True])
+def test_fold_counts_below_two_are_refused(bad: object) -> None:
+    with pytest.raises(ConfigError, match=">= 2"):
+        crossfit_plan(BY_SPACE, ITEMS, bad)  # type: ignore[arg-type]
