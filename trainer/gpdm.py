@@ -53,6 +53,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike
 
 from motiond.errors import KernelMatrixError, NotFittedError, SpecError
@@ -103,6 +104,38 @@ REFINE_STEPS = 5
 #: Initial Marquardt damping of :meth:`GPDM.refine`, relative to the mean curvature;
 #: divided by 3 after an accepted step and multiplied by 10 after a rejected one.
 _REFINE_DAMPING = 1e-2
+
+
+#: Settings that define the objective: a warm start (``GPDM.fit(..., init=)``) needs
+#: them equal in ``init``. The optimiser's settings (rounds, iterations, tol) may differ.
+_WARM_SETTINGS = (
+    "n_latent",
+    "dynamics_order",
+    "balanced",
+    "kappa",
+    "fix_rbf_variance",
+    "back_constraint",
+)
+
+
+def _least_squares_weights(k_bc: FloatArray, x: FloatArray) -> FloatArray:
+    """A minimising ``|K_bc A - X|`` (minimum norm), the back-constraint closest to given latents.
+
+    Parameters
+    ----------
+    k_bc : (N, N) float array
+        Pose kernel of the training poses.
+    x : (N, Q) float array
+
+    Returns
+    -------
+    (N, Q) float array
+    """
+    # LAPACK gelsd (SVD): a pose kernel is often numerically singular, and a
+    # minimum-norm A keeps the optimiser's coordinates well scaled.
+    a, _, _, _ = scipy.linalg.lstsq(k_bc, x, lapack_driver="gelsd")
+    out: FloatArray = np.ascontiguousarray(a)
+    return out
 
 
 class _Tracker:
@@ -314,6 +347,11 @@ class GPDM:
         k(x*, X_) rec_weights_``.
     """
 
+    # Declared for the type checker: a warm start reads another fit's learned state.
+    beta_: FloatArray
+    alpha_: FloatArray
+    w_: FloatArray
+
     def __init__(
         self,
         n_latent: int = 3,
@@ -385,7 +423,26 @@ class GPDM:
         x: FloatArray = PCALatent(self.n_latent).fit_transform(yc)
         return x
 
-    def fit(self, sequences: ArrayLike | Sequence[ArrayLike]) -> GPDM:
+    def _check_init(self, init: GPDM, d: int) -> None:
+        """A warm start needs a fitted GPDM of the same pose width and objective."""
+        if not isinstance(init, GPDM):
+            raise SpecError(f"init must be a fitted GPDM or None, got {type(init).__name__}")
+        init._check_fitted()
+        theirs = (init.mean_.shape[0], init.X_.shape[1])
+        if theirs != (d, self.n_latent):
+            raise SpecError(
+                f"init has D = {theirs[0]}, Q = {theirs[1]}; this fit has D = {d}, "
+                f"Q = {self.n_latent}: warm-start from a GPDM fitted on the same features"
+            )
+        differ = [name for name in _WARM_SETTINGS if getattr(init, name) != getattr(self, name)]
+        if differ:
+            pairs = ", ".join(f"{k}={getattr(init, k)!r} vs {getattr(self, k)!r}" for k in differ)
+            raise SpecError(
+                f"init was fitted with other settings ({pairs}); warm-start only from a "
+                "GPDM with the same objective settings"
+            )
+
+    def fit(self, sequences: ArrayLike | Sequence[ArrayLike], init: GPDM | None = None) -> GPDM:
         """Fit on one pose sequence or several sharing one latent space.
 
         Parameters
@@ -393,6 +450,17 @@ class GPDM:
         sequences : (T, D) float array, or list of (T_i, D) float arrays
             Preprocessed poses (the model subtracts their common mean). Each
             sequence needs at least ``dynamics_order + 1`` frames.
+        init : GPDM, optional
+            A warm start: an already fitted GPDM with the same D, Q and
+            objective settings (``n_latent``, ``dynamics_order``, ``balanced``,
+            ``kappa``, ``fix_rbf_variance``, ``back_constraint``), typically
+            fitted on a superset of ``sequences`` (one subject held out). The
+            fit starts from its hyperparameters (beta, alpha, w) and from its
+            projection of the new poses, ``X = init.project(poses)``; with
+            back-constraints, from the A whose ``K_bc A`` fits that X in least
+            squares (``K_bc`` this fit's own pose kernel). ``mean_`` is the
+            mean of ``sequences``; ``init`` is not modified. Deterministic
+            like a cold fit.
 
         Returns
         -------
@@ -402,6 +470,8 @@ class GPDM:
         y = np.vstack(seqs)
         n, d = y.shape
         self._check_params(n, d)
+        if init is not None:
+            self._check_init(init, d)
         t0 = time.perf_counter()
         mean = y.mean(axis=0)
         yc = y - mean
@@ -421,10 +491,13 @@ class GPDM:
             else median_inverse_width(yc) * float(self.bc_width_scale)
         )
         k_bc: FloatArray | None = None
-        x_init = self._initial_latents(yc)
+        x_init = self._initial_latents(yc) if init is None else init.project(y)
         if self.back_constraint:
             k_bc = pose_kernel(yc, None, gamma_bc)
-            x_init = ridge_solve(k_bc, x_init, self.bc_ridge)  # A with K_bc A ~ X_init
+            if init is None:
+                x_init = ridge_solve(k_bc, x_init, self.bc_ridge)  # A with K_bc A ~ X_init
+            else:
+                x_init = _least_squares_weights(k_bc, x_init)
 
         def to_x(p: FloatArray) -> FloatArray:
             if k_bc is None:
@@ -433,9 +506,14 @@ class GPDM:
             out[: n * q] = (k_bc @ p[: n * q].reshape(n, q)).ravel()
             return out
 
-        params = pack_params(x_init, self.beta_init, self.alpha_init)
+        if init is None:
+            params = pack_params(x_init, self.beta_init, self.alpha_init)
+            w = np.ones(d)
+        else:
+            params = pack_params(x_init, init.beta_, init.alpha_)
+            w = init.w_.copy()
+            problem = problem.with_w(w)
         params[n * q :] = np.clip(params[n * q :], LOG_MIN, LOG_MAX)
-        w = np.ones(d)
         state_f = objective_terms(to_x(params), problem)["total"]
         state: tuple[FloatArray, FloatArray, float] = (params, w, state_f)
 

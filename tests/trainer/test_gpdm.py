@@ -208,6 +208,71 @@ def test_invalid_inputs_are_rejected() -> None:
         GPDM().latent_for(0)
 
 
+# --------------------------------------------------------------------------- warm start
+
+
+def _subjects(n_subjects: int = 4, n: int = 24) -> list[np.ndarray]:
+    """One motion performed by several "subjects": shifted in phase, scaled, own noise."""
+    return [
+        _smooth_motion(n, 6, seed=s, phase=0.1 * s) * (1.0 + 0.05 * s) for s in range(n_subjects)
+    ]
+
+
+def test_warm_start_on_its_own_data_starts_at_its_objective() -> None:
+    seqs = _subjects()
+    init = GPDM(n_rounds=12).fit(seqs)
+    start = GPDM(n_rounds=0).fit(seqs, init=init)
+    # Back-constrained: the least-squares A reproduces init's latents, hence its objective.
+    assert np.allclose(start.X_, init.X_, atol=1e-8)
+    assert start.objective_ == pytest.approx(init.objective_, rel=1e-9)
+    assert np.array_equal(start.beta_, init.beta_)
+    assert np.array_equal(start.alpha_, init.alpha_)
+    assert np.array_equal(start.w_, init.w_)
+    # The rounds go on from there: never above init's objective.
+    more = GPDM(n_rounds=3).fit(seqs, init=init)
+    assert more.objective_ <= init.objective_ + 1e-9 * abs(init.objective_)
+    assert more.history_[0] < init.objective_
+
+
+def test_free_warm_start_starts_from_the_projection() -> None:
+    seqs = _subjects()
+    init = GPDM(n_rounds=3, back_constraint=False).fit(seqs)
+    start = GPDM(n_rounds=0, back_constraint=False).fit(seqs[1:], init=init)
+    assert np.array_equal(start.X_, init.project(np.vstack(seqs[1:])))
+    assert np.array_equal(start.alpha_, init.alpha_)
+
+
+def test_warm_start_on_a_subset_reaches_a_cold_fit_in_few_rounds() -> None:
+    seqs = _subjects()
+    init = GPDM(n_rounds=30).fit(seqs)
+    held_out = seqs[1:]  # one subject removed, as in cross-fitting
+    cold = GPDM(n_rounds=30).fit(held_out)
+    warm = GPDM(n_rounds=8).fit(held_out, init=init)
+    again = GPDM(n_rounds=8).fit(held_out, init=init)
+    assert warm.objective_ <= cold.objective_
+    assert warm.objective_ < warm.history_[0]
+    assert np.array_equal(warm.X_, again.X_)  # deterministic
+    assert warm.X_.shape == (72, 3)
+    assert np.allclose(warm.mean_, np.vstack(held_out).mean(axis=0))
+
+
+def test_warm_start_needs_a_fitted_gpdm_of_the_same_kind() -> None:
+    seqs = _subjects(2)
+    init = GPDM(n_rounds=1).fit(seqs)
+    with pytest.raises(NotFittedError):
+        GPDM().fit(seqs, init=GPDM())
+    with pytest.raises(SpecError, match="D = 6"):
+        GPDM().fit([s[:, :5] for s in seqs], init=init)
+    with pytest.raises(SpecError, match="Q = 3"):
+        GPDM(n_latent=2).fit(seqs, init=init)
+    with pytest.raises(SpecError, match="dynamics_order=2 vs 1"):
+        GPDM(dynamics_order=1).fit(seqs, init=init)
+    with pytest.raises(SpecError, match="back_constraint"):
+        GPDM(back_constraint=False).fit(seqs, init=init)
+    with pytest.raises(SpecError, match="init must be a fitted GPDM"):
+        GPDM().fit(seqs, init=object())  # type: ignore[arg-type]
+
+
 def test_reference_poses_follow_the_reference_data_handling() -> None:
     channels = ["root.tx", "root.ty", "root.tz", "root.rx", "lhand.rx", "lfemur.rx", "rtoes.rx"]
     t = np.arange(13, dtype=float)
