@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,6 +83,9 @@ N_ALPHA = 4
 _LOG_2PI = math.log(2.0 * math.pi)
 
 _gemm = blas.dgemm
+_symm = blas.dsymm
+_syrk = blas.dsyrk
+_potrf = lapack.dpotrf
 _potrs = lapack.dpotrs
 _potri = lapack.dpotri
 
@@ -309,22 +312,42 @@ def _dyn_io(x: FloatArray, prob: GPDMProblem) -> tuple[FloatArray, FloatArray]:
 # --------------------------------------------------------------------------- objective
 
 
-def _factor_inverse(base: FloatArray, noise: float) -> tuple[float, FloatArray, float]:
-    """Cholesky of ``base + noise I`` (jittered if needed): log-determinant and full inverse.
+def _exp_upper(e: FloatArray) -> None:
+    """``exp`` in place on the upper triangle (diagonal included) of an F-ordered matrix.
+
+    The symmetric routines below read one triangle only, so the other is left
+    as it is; column blocks keep the passes contiguous.
+    """
+    m = e.shape[0]
+    step = max(64, -(-m // 8))
+    for j0 in range(0, m, step):
+        j1 = min(m, j0 + step)
+        blk = e[:j1, j0:j1]
+        np.exp(blk, out=blk)
+
+
+def _factor_inverse(
+    k: FloatArray, noise: float, rebuild: Callable[[], FloatArray]
+) -> tuple[float, FloatArray, float]:
+    """Cholesky of ``k + noise I`` in place: log-determinant and the inverse's upper triangle.
 
     Parameters
     ----------
-    base : (M, M) float array
-        Symmetric noise-free kernel matrix (not modified).
+    k : (M, M) F-ordered float array
+        Symmetric noise-free kernel matrix; only its upper triangle is read,
+        and it is overwritten (by the inverse).
     noise : float
         Added to the diagonal.
+    rebuild : callable
+        Returns a fresh copy of ``k`` (any order), for the jittered retry
+        when ``k + noise I`` does not factor.
 
     Returns
     -------
     logdet : float
-        ``ln|base + (noise + jitter) I|``.
-    inverse : (M, M) float array
-        Its inverse, symmetric (from the Cholesky factor, LAPACK ``dpotri``).
+        ``ln|k + (noise + jitter) I|``.
+    inverse : (M, M) F-ordered float array
+        ``k``'s buffer: the inverse in the upper triangle, zeros below.
     jitter : float
         Extra diagonal added so that the matrix factored (0.0 normally).
 
@@ -333,19 +356,24 @@ def _factor_inverse(base: FloatArray, noise: float) -> tuple[float, FloatArray, 
     KernelMatrixError
         If the matrix has non-finite entries or stays indefinite under jitter.
     """
-    m = base.shape[0]
-    k = base.copy()
+    m = k.shape[0]
     k.flat[:: m + 1] += noise
-    low, jitter = cholesky_jittered(k, lower=True)
-    logdet = 2.0 * float(np.log(low.diagonal()).sum())
-    if not math.isfinite(logdet):  # NaN entries can slip through dpotrf
-        raise KernelMatrixError("kernel matrix has non-finite entries; the latent points diverged")
-    inv, info = _potri(low, lower=1, overwrite_c=1)
+    up, info = _potrf(k, lower=0, clean=1, overwrite_a=1)
+    jitter = 0.0
+    logdet = 2.0 * float(np.log(up.diagonal()).sum()) if info == 0 else math.nan
+    if not math.isfinite(logdet):
+        fresh = np.asfortranarray(rebuild())
+        fresh.flat[:: m + 1] += noise
+        up, jitter = cholesky_jittered(fresh, lower=False)
+        logdet = 2.0 * float(np.log(up.diagonal()).sum())
+        if not math.isfinite(logdet):  # NaN entries can slip through dpotrf
+            raise KernelMatrixError(
+                "kernel matrix has non-finite entries; the latent points diverged"
+            )
+    inv, info = _potri(up, lower=0, overwrite_c=1)
     if info != 0:  # pragma: no cover - the factor came from a successful dpotrf
         raise KernelMatrixError(f"LAPACK dpotri failed (info={info})")
-    full: FloatArray = inv + inv.T  # the other triangle of inv is zero (clean=1)
-    full.flat[:: m + 1] *= 0.5
-    return logdet, full, jitter
+    return logdet, inv, jitter
 
 
 def _clip_log(v: float) -> float:
@@ -368,7 +396,7 @@ def _rbf_exponent(
 
     Returns
     -------
-    e : (M, M) float array
+    e : (M, M) F-ordered float array
     h : (M,) float array
     left : (M, Q + 2) float array
         ``[gamma x, -h, 1]``; the gradient reuses it (``G @ left`` gives
@@ -377,16 +405,16 @@ def _rbf_exponent(
     m, q = x.shape
     h = sq_norms * (0.5 * gamma)
     h -= 0.5 * log_scale
-    left = np.empty((m, q + 2))
+    left = np.empty((m, q + 2), order="F")
     left[:, :q] = x
     left[:, :q] *= gamma
     left[:, q] = -h
     left[:, q + 1] = 1.0
-    right = np.empty((q + 2, m))
-    right[:q] = x.T
-    right[q] = 1.0
-    right[q + 1] = -h
-    e: FloatArray = left @ right
+    right = np.empty((m, q + 2), order="F")
+    right[:, :q] = x
+    right[:, q] = 1.0
+    right[:, q + 1] = -h
+    e: FloatArray = _gemm(1.0, left, right, trans_b=1)
     e.flat[:: m + 1] = log_scale
     return e, h, left
 
@@ -396,9 +424,12 @@ def _evaluate(
 ) -> tuple[float, FloatArray | None]:
     """Objective (and gradient) of the module docstring; see :func:`neg_log_posterior`.
 
-    Written for speed on N ~ 100: every N x N pass counts, BLAS gemm is cheap,
-    small LAPACK calls are not. The RBF exponent ``-gamma/2 |x_i - x_j|^2``
-    is built from one Gram matrix, and it doubles as the width derivative.
+    Written for speed at N ~ 100-400: each kernel matrix is factored once per
+    point and its inverse (``dpotri``) serves the value and the gradient;
+    every N x N matrix lives in one F-ordered buffer of which only the upper
+    triangle is formed and read (``dsymm``, ``dsyrk``); the RBF exponent
+    ``-gamma/2 |x_i - x_j|^2`` is built from one Gram matrix, and it doubles
+    as the width derivative.
     """
     n, q, d = prob.n_frames, prob.n_latent, prob.n_channels
     nq = n * q
@@ -411,11 +442,13 @@ def _evaluate(
     # Reconstruction: K_Y = exp(e) + I / prec with e_ij = ln sig - gam/2 |x_i - x_j|^2.
     ls = logs[1]
     kr, h, left = _rbf_exponent(x, np.einsum("ij,ij->i", x, x), gam, ls)
-    np.exp(kr, out=kr)
-    logdet_y, kinv, jit_y = _factor_inverse(kr, 1.0 / prec)
-    # BLAS directly on Fortran-ordered operands (kinv is symmetric: either view will
-    # do); numpy's matmul picks slower kernels for these shapes.
-    a = _gemm(1.0, kinv if kinv.flags.f_contiguous else kinv.T, prob.yw)  # (N, D), F order
+    _exp_upper(kr)
+
+    def rebuild_y() -> FloatArray:
+        return np.exp(_rbf_exponent(x, np.einsum("ij,ij->i", x, x), gam, ls)[0])
+
+    logdet_y, kinv, jit_y = _factor_inverse(kr.copy(order="F"), 1.0 / prec, rebuild_y)
+    a = _symm(1.0, kinv, prob.yw)  # (N, D) = K^-1 Y W, F order
     fit_y = float(np.vdot(a.T, prob.yw.T))
     e_rec = 0.5 * d * logdet_y + 0.5 * fit_y + prob.const_rec
 
@@ -429,14 +462,19 @@ def _evaluate(
         xout = x[prob._out] - x1
     qin = xin.shape[1]
     la1 = logs[3]
-    pm = xin @ xin.T.copy()  # the linear kernel's Gram matrix; its diagonal is |x|^2
-    kdr, hd, left_d = _rbf_exponent(xin, pm.diagonal(), a2, la1)
-    np.exp(kdr, out=kdr)
-    base = pm
-    base *= a3
+    xin_f = np.asfortranarray(xin)
+    base = _syrk(a3, xin_f)  # a3 P, upper triangle, F order
+    kdr, hd, left_d = _rbf_exponent(xin, np.einsum("ij,ij->i", xin, xin), a2, la1)
+    _exp_upper(kdr)
     base += kdr
-    logdet_x, kdinv, jit_x = _factor_inverse(base, 1.0 / a4)
-    b = kdinv @ xout
+
+    def rebuild_x() -> FloatArray:
+        return np.exp(_rbf_exponent(xin, np.einsum("ij,ij->i", xin, xin), a2, la1)[0]) + a3 * (
+            xin @ xin.T
+        )
+
+    logdet_x, kdinv, jit_x = _factor_inverse(base, 1.0 / a4, rebuild_x)
+    b = _symm(1.0, kdinv, xout)
     fit_x = float(np.vdot(b, xout))
     x0 = x[prob._s0]
     e_start = 0.5 * float(np.vdot(x0, x0))
@@ -462,12 +500,10 @@ def _evaluate(
     c = 0.5 * d
     tr_kinv = float(kinv.trace())
     a_sq = float(np.vdot(a.T, a.T))
-    m = kinv
-    aat = _gemm(1.0 / d, a, a, trans_b=1)  # symmetric, F order
-    m -= aat if m.flags.f_contiguous else aat.T
+    m = _syrk(-1.0 / d, a, beta=1.0, c=kinv, overwrite_c=1)  # upper triangle
     m *= kr  # M / c = (dE/dK o K_rbf) / c
-    # M @ [gam x, -h, 1] gives gam M x and the row sums of M in one gemm.
-    ml = m @ left
+    # M @ [gam x, -h, 1] gives gam M x and the row sums of M in one product.
+    ml = _symm(1.0, m, left)
     msum = ml[:, q + 1]
     np.subtract(ml[:, :q], msum[:, None] * left[:, :q], out=gx)
     gx *= 2.0 * c
@@ -483,20 +519,19 @@ def _evaluate(
     cd = 0.5 * q * lam
     tr_kdinv = float(kdinv.trace())
     b_sq = float(np.vdot(b, b))
-    gd = kdinv
-    gd -= b @ (b * (1.0 / q)).T.copy()
-    gxin = gd @ xin
-    g_a3 = a3 * cd * float(np.vdot(gxin, xin)) + 1.0
+    gd = _syrk(-1.0 / q, b, beta=1.0, c=kdinv, overwrite_c=1)
+    gxin = _symm(1.0, gd, xin_f)
+    g_a3 = a3 * cd * float(np.vdot(gxin, xin_f)) + 1.0
     g_a4 = -(cd * tr_kdinv - 0.5 * lam * b_sq) / a4 + 1.0
     gxin *= 2.0 * a3 * cd
     md = gd
     md *= kdr
-    mdl = md @ left_d
+    mdl = _symm(1.0, md, left_d)
     mdsum = mdl[:, qin + 1]
     gxin += (mdl[:, :qin] - mdsum[:, None] * left_d[:, :qin]) * (2.0 * cd)
     mdsum_all = cd * float(mdsum.sum())
     g_a1 = mdsum_all + 1.0
-    md_e = float(np.vdot(xin, mdl[:, :qin])) - 2.0 * float(hd @ mdsum)
+    md_e = float(np.vdot(xin_f, mdl[:, :qin])) - 2.0 * float(hd @ mdsum)
     g_a2 = cd * md_e - la1 * mdsum_all + 1.0
     gxout = b * lam
     if prob.order == 1:
