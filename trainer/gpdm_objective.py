@@ -469,9 +469,9 @@ def _evaluate(
     base += kdr
 
     def rebuild_x() -> FloatArray:
-        return np.exp(_rbf_exponent(xin, np.einsum("ij,ij->i", xin, xin), a2, la1)[0]) + a3 * (
-            xin @ xin.T
-        )
+        out: FloatArray = np.exp(_rbf_exponent(xin, np.einsum("ij,ij->i", xin, xin), a2, la1)[0])
+        out += a3 * (xin @ xin.T)
+        return out
 
     logdet_x, kdinv, jit_x = _factor_inverse(base, 1.0 / a4, rebuild_x)
     b = _symm(1.0, kdinv, xout)
