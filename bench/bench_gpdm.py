@@ -7,16 +7,24 @@ differences after downsampling, mean subtracted, Q = 3, second-order
 dynamics with difference outputs, Linear+RBF dynamics kernel, 100 rounds x
 10 SCG iterations.
 
-The script prints absolute figures (wall seconds per fit, evaluations, the
-cost of one objective+gradient evaluation) beside the reference's, which
-were measured once, not by this script: Wang's MATLAB GPDM code under GNU
-Octave, on the development machine, on the same data (see
-docs/performance.md). No ratio is printed: the two were not timed together.
+The script prints absolute figures only: wall seconds per fit, objective
+evaluations and the cost of one objective+gradient evaluation, the objective
+against time, and the latent scale (std of X). The reference's figures
+beside them were measured once, not by this script (Wang's MATLAB GPDM code
+under GNU Octave 7.3, on the project's 2-core development machine, side by
+side with motiond on 2026-12-17; see docs/performance.md): a ratio holds
+only when both sides ran in one sitting, so none is printed.
+
+Modes: ``reference`` restarts SCG every round, as the reference code;
+``warm`` carries SCG's direction and scale across the rounds
+(``warm_start=True``); ``class`` is the class fits' schedule in training
+(``warm_start=True``, 42 rounds: ``CLASS_GPDM_DEFAULTS`` and the trainer's
+``gpdm_rounds``).
 
 Run from the repository root::
 
     .venv/bin/python bench/bench_gpdm.py            # 5 fits per mode
-    .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference
+    .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference class
     .venv/bin/python bench/bench_gpdm.py --repeat 1 --spread 10   # rounding sensitivity
 
 BLAS is pinned to one thread (threadpoolctl) around the timed fits.
@@ -37,25 +45,31 @@ from threadpoolctl import threadpool_limits
 
 from motiond.data import data_root
 from motiond.io.loader import load_motion
-from motiond.trainer.gpdm import GPDM
+from motiond.trainer import gpdm as gpdm_module
+from motiond.trainer.gpdm import GPDM, RoundInfo
 from motiond.trainer.gpdm_objective import (
     GPDMProblem,
     neg_log_posterior,
     objective_terms,
 )
 
-# The reference's own run of this setting (GNU Octave 7.3 on a 2-core machine, measured
-# once, not by this script): what it printed and what its profile showed.
-REFERENCE_SECONDS = 22.0
+# The reference's run of this setting: Wang's GPDM code under GNU Octave 7.3 on the
+# project's 2-core development machine, six fits alternated with motiond's on
+# 2026-12-17 (not measured by this script; the machine's speed varies by day).
+REFERENCE_MEASURED = "GNU Octave 7.3, 2-core development machine, 2026-12-17"
+REFERENCE_SECONDS = "50-82 s per fit"
 REFERENCE_OBJECTIVE = -1423.4
 REFERENCE_EVALS = "1,100 objective + ~2,100 gradient evaluations"
-REFERENCE_EVAL_COST = "objective ~2.1 ms, gradient ~5.9 ms (minima)"
+REFERENCE_EVAL_COST = "objective 5.3-8.1 ms + gradient 15.7-25.5 ms"
 
-# The reference fits X freely: no back-constraint (motiond's default) in either mode.
-MODES = {
-    "reference": {"warm_start": False, "back_constraint": False},
-    "warm": {"warm_start": True, "back_constraint": False},
+# The reference fits X freely: no back-constraint (motiond's default) in any mode.
+MODES: dict[str, dict[str, object]] = {
+    "reference": {"warm_start": False, "back_constraint": False, "n_rounds": 100},
+    "warm": {"warm_start": True, "back_constraint": False, "n_rounds": 100},
+    "class": {"warm_start": True, "back_constraint": False, "n_rounds": 42},
 }
+#: Rounds at which the objective-against-time curve is printed.
+CURVE_ROUNDS = (10, 20, 30, 40, 42, 50, 60, 80, 100)
 
 
 def _blas_one_thread() -> contextlib.AbstractContextManager[object]:
@@ -100,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         "--modes",
         nargs="+",
         choices=sorted(MODES),
-        default=["reference", "warm"],
-        help="reference: SCG restarted every round (as the reference); warm: warm_start=True",
+        default=["reference", "class"],
+        help="reference: SCG restarted every round (as the reference), 100 rounds; "
+        "warm: warm_start=True, 100 rounds; class: warm_start=True, 42 rounds",
     )
     parser.add_argument(
         "--spread",
@@ -119,37 +134,44 @@ def main(argv: list[str] | None = None) -> int:
         print(f"missing {path}: set MOTIOND_DATA to the folder holding cmu/", file=sys.stderr)
         return 2
     y = load_setting(path)
-    print(f"data: {path}  N = {y.shape[0]}, D = {y.shape[1]}, Q = 3, second order, 100 x 10 SCG")
+    print(f"data: {path}  N = {y.shape[0]}, D = {y.shape[1]}, Q = 3, second order, 10 SCG/round")
+    print(f"code: {Path(gpdm_module.__file__).resolve().parent.parent}")
     print(
-        f"reference (Octave, measured once on the development machine, not by this run): "
-        f"~{REFERENCE_SECONDS:.0f} s per fit, objective {REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}"
+        f"reference (not measured by this run; {REFERENCE_MEASURED}): {REFERENCE_SECONDS}, "
+        f"objective about {REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}, {REFERENCE_EVAL_COST}"
     )
     with _blas_one_thread():
         for mode in args.modes:
             walls: list[float] = []
             model = None
+            curve: list[tuple[int, float, int, float, float]] = []
             for _ in range(args.repeat):
+                curve = []
+
+                def record(
+                    info: RoundInfo, curve: list[tuple[int, float, int, float, float]] = curve
+                ) -> None:
+                    curve.append(
+                        (info.round, info.seconds, info.n_fev, info.objective, float(info.x.std()))
+                    )
+
                 t0 = time.perf_counter()
                 model = GPDM(
-                    n_latent=3, dynamics_order=2, n_rounds=100, iters_per_round=10, **MODES[mode]
+                    n_latent=3, dynamics_order=2, iters_per_round=10, callback=record, **MODES[mode]
                 ).fit(y)  # type: ignore[arg-type]
                 walls.append(time.perf_counter() - t0)
             assert model is not None
             med = statistics.median(walls)
             terms = objective_terms(model.params_, model.problem_)
-            print(f"\n[{mode}] warm_start={MODES[mode]['warm_start']}")
+            print(f"\n[{mode}] " + ", ".join(f"{k}={v}" for k, v in MODES[mode].items()))
             print("  wall s per fit: " + ", ".join(f"{w:.3f}" for w in walls))
-            print(
-                f"  min {min(walls):.3f} s, median {med:.3f} s "
-                f"(reference: ~{REFERENCE_SECONDS:.0f} s, measured another day)"
-            )
+            print(f"  min {min(walls):.3f} s, median {med:.3f} s")
             print(
                 f"  {model.n_fev_} objective+gradient evaluations: "
                 f"{med / model.n_fev_ * 1e3:.3f} ms of fit wall time per evaluation"
             )
             print(
-                f"  objective {model.objective_:.4f} (reference {REFERENCE_OBJECTIVE}; "
-                f"difference {model.objective_ - REFERENCE_OBJECTIVE:+.4f})"
+                f"  objective {model.objective_:.4f}, latent scale (std of X) {model.X_.std():.3f}"
             )
             print(
                 f"  reconstruction {terms['reconstruction']:.4f}, "
@@ -161,6 +183,12 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"  beta {np.array2string(model.beta_, precision=4)}")
             print(f"  alpha {np.array2string(model.alpha_, precision=4)}")
+            print(
+                "  objective against time (last fit): round, seconds, evaluations, objective, std X"
+            )
+            for rnd, sec, fev, obj, scale in curve:
+                if rnd in CURVE_ROUNDS:
+                    print(f"    {rnd:4d} {sec:8.3f} {fev:6d} {obj:11.4f} {scale:6.3f}")
         if args.spread:
             finals = [_PerturbedInit(1e-12, seed).fit(y).objective_ for seed in range(args.spread)]
             print(
@@ -169,13 +197,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"max {max(finals):.4f}; at or below {REFERENCE_OBJECTIVE}: "
                 f"{sum(f <= REFERENCE_OBJECTIVE for f in finals)}/{len(finals)}"
             )
-        # Per-evaluation cost at the start and at the end of a fit.
+        # Per-evaluation cost at the start and at the end of a reference-mode fit.
         start = GPDM(n_rounds=0, back_constraint=False).fit(y)
         end = GPDM(back_constraint=False).fit(y)
         for label, m in (("initial", start), ("fitted", end)):
             cost = eval_cost(m.params_, m.problem_)
             print(f"\nobjective+gradient, {label} point: {cost * 1e6:.0f} us per evaluation")
-        print(f"(reference, measured another day: {REFERENCE_EVAL_COST})")
+        print(f"(reference, not measured by this run: {REFERENCE_EVAL_COST}; {REFERENCE_MEASURED})")
     return 0
 
 

@@ -4,8 +4,9 @@ Every labelled AMC of ``$MOTIOND_DATA/cmu/INDEX.tsv`` (labels from the
 index) is loaded and preprocessed at 40 Hz by one Preprocessor fitted on all
 of them. Then:
 
-(a) **Whole development set.** One GPDM per class (default GPDM settings: Q = 3,
-    100 rounds x 10 SCG iterations) on at most ``--max-frames`` frames per
+(a) **Whole development set.** One GPDM per class (the class fits' settings,
+    ``CLASS_GPDM_DEFAULTS``: Q = 3, 42 rounds x 10 SCG iterations, SCG's state
+    carried across rounds) on at most ``--max-frames`` frames per
     class (contiguous segments, :mod:`motiond.trainer.segments`), two worker
     processes. The wall time counts everything from the start of the script:
     loading, preprocessing and fitting. For each class, the frames *not* used in
@@ -26,11 +27,19 @@ of them. Then:
     the evaluations of a default fit in (a), extrapolates an exact fit on all
     frames.
 
+(d) **Objective against time** (``--curve LABEL``, instead of the above):
+    one class at the budget, fitted with the GPDM default schedule (SCG
+    restarted every round, 100 rounds) and with the class fits' schedule
+    (``warm_start=True``, 42 rounds), printing objective, evaluations and the
+    latent scale against time. Runs with older code too, for side-by-side
+    timings of two checkouts.
+
 Run from the repository root (about 6-9 minutes on two cores, depending on load)::
 
     .venv/bin/python bench/bench_training.py
     .venv/bin/python bench/bench_training.py --skip-sweep          # (a) and (c) only
     .venv/bin/python bench/bench_training.py --max-frames 400 --sweep-budgets 200 400
+    .venv/bin/python bench/bench_training.py --curve jump                # (d) only
 
 BLAS is pinned to one thread per process (workers get one from joblib).
 """
@@ -60,9 +69,9 @@ from motiond.trainer.classfit import (
     fit_class_models,
     format_summary,
 )
-from motiond.trainer.gpdm import ALPHA_INIT, BETA_INIT, GPDM
+from motiond.trainer.gpdm import ALPHA_INIT, BETA_INIT, GPDM, RoundInfo
 from motiond.trainer.gpdm_objective import GPDMProblem, neg_log_posterior, pack_params
-from motiond.trainer.segments import Segment, held_out_masks
+from motiond.trainer.segments import Segment, held_out_masks, select_segments, take_segments
 
 # One BLAS/OpenMP thread in this process (the fit workers limit their own, see
 # motiond.trainer.parallel). threadpoolctl reaches the libraries loaded so far, so
@@ -312,6 +321,46 @@ def extrapolate(classes: dict[str, list[FloatArray]], evaluations: float) -> Non
     )
 
 
+#: (d): the GPDM default schedule and the class fits' (``CLASS_GPDM_DEFAULTS``).
+CURVE_MODES: dict[str, dict[str, object]] = {
+    "reference": {"warm_start": False, "n_rounds": 100},
+    "class": {"warm_start": True, "n_rounds": 42},
+}
+CURVE_ROUNDS = (10, 20, 30, 40, 42, 50, 60, 80, 100)
+
+
+def curve(trials: list[FloatArray], budget: int, modes: Sequence[str]) -> None:
+    """Objective against time of one class's fit, for each schedule in ``modes``."""
+    from motiond import trainer
+
+    segs = select_segments([t.shape[0] for t in trials], budget, min_frames=3, seed=0)
+    seqs = take_segments(trials, segs)
+    n = sum(s.shape[0] for s in seqs)
+    print(f"code: {Path(trainer.__file__).resolve().parent}")
+    print(f"N = {n} frames in {len(seqs)} segments, back-constrained, bc_width_scale 0.25")
+    for mode in modes:
+        rows: list[tuple[int, float, int, float, float]] = []
+
+        def record(
+            info: RoundInfo, rows: list[tuple[int, float, int, float, float]] = rows
+        ) -> None:
+            rows.append((info.round, info.seconds, info.n_fev, info.objective, float(info.x.std())))
+
+        t0 = time.perf_counter()
+        model = GPDM(bc_width_scale=0.25, log_every=0, callback=record, **CURVE_MODES[mode])  # type: ignore[arg-type]
+        model.fit(seqs)
+        wall = time.perf_counter() - t0
+        print(
+            f"\n[{mode}] {CURVE_MODES[mode]}: {wall:.1f} s, {model.n_fev_} evaluations "
+            f"({wall / model.n_fev_ * 1e3:.2f} ms each), objective {model.objective_:.1f}, "
+            f"std X {model.X_.std():.3f}"
+        )
+        print("  round, seconds, evaluations, objective, std X")
+        for rnd, sec, fev, obj, scale in rows:
+            if rnd in CURVE_ROUNDS:
+                print(f"  {rnd:4d} {sec:8.2f} {fev:6d} {obj:12.1f} {scale:6.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES)
@@ -321,6 +370,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep-rounds", type=int, default=30)
     parser.add_argument("--skip-sweep", action="store_true")
     parser.add_argument("--verbose", action="store_true", help="log the per-class progress")
+    parser.add_argument("--curve", metavar="LABEL", help="(d) only: objective against time")
+    parser.add_argument(
+        "--curve-modes", nargs="+", choices=sorted(CURVE_MODES), default=["reference", "class"]
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
@@ -341,10 +394,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{raw} frames at 120 Hz -> {n_all} at 40 Hz, F = {len(prep.feature_names_)}; "
         f"loaded and preprocessed in {loaded:.1f} s"
     )
+    if args.curve:
+        curve(classes[args.curve], args.max_frames, args.curve_modes)
+        return 0
     print()
     print(
         f"(a) whole development set: one GPDM per class, at most {args.max_frames} frames each, "
-        f"default GPDM (100 rounds x 10 SCG), n_jobs={args.n_jobs}"
+        f"the class fits' GPDM settings, n_jobs={args.n_jobs}"
     )
     fitted = whole_set(classes, prep, args.max_frames, args.n_jobs)
     total = time.perf_counter() - _T_START

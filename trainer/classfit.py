@@ -48,6 +48,7 @@ from motiond.trainer.segments import (
 from motiond.types import FloatArray
 
 __all__ = [
+    "CLASS_GPDM_DEFAULTS",
     "DEFAULT_MAX_FRAMES",
     "ClassFitSummary",
     "ClassModels",
@@ -59,6 +60,12 @@ logger = logging.getLogger("motiond.trainer.classfit")
 
 #: Default frame budget per class (see ``bench/bench_training.py``).
 DEFAULT_MAX_FRAMES = 400
+
+#: GPDM settings of the class fits unless ``gpdm_params`` says otherwise: SCG's
+#: search state carried across rounds (``warm_start``) and 42 rounds, which reach
+#: the objective of 100 restarted rounds (the GPDM default) at the same latent
+#: scale in about 0.42 of the evaluations (figures: docs/performance.md); workers do not log.
+CLASS_GPDM_DEFAULTS: Mapping[str, Any] = {"log_every": 0, "warm_start": True, "n_rounds": 42}
 
 #: GPDM constructor arguments that cannot be sent to worker processes.
 _UNSENDABLE = ("callback",)
@@ -146,7 +153,7 @@ def _fit_class(job: _ClassJob) -> tuple[GPDM, float]:
 
 def _gpdm_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
     """GPDM constructor arguments, checked here rather than in a worker."""
-    out: dict[str, Any] = {"log_every": 0}
+    out: dict[str, Any] = dict(CLASS_GPDM_DEFAULTS)
     out.update(params or {})
     allowed = set(inspect.signature(GPDM.__init__).parameters) - {"self"}
     unknown = sorted(set(out) - allowed)
@@ -217,7 +224,8 @@ def fit_class_models(
         Segment length and the length it may shrink to for full trial coverage.
     gpdm_params : mapping, optional
         :class:`~motiond.trainer.gpdm.GPDM` constructor arguments (default:
-        its defaults, with ``log_every=0`` since workers do not log).
+        its defaults with :data:`CLASS_GPDM_DEFAULTS`: ``warm_start=True``,
+        ``n_rounds=42``, ``log_every=0``).
     seed : int
         Seed of the segment selection (the same for every class).
     n_jobs : int

@@ -85,6 +85,7 @@ __all__ = [
     "DEFAULT_BACK_CONSTRAINT",
     "GPDM",
     "REFINE_STEPS",
+    "RTOL_ROUNDS",
     "RoundInfo",
 ]
 
@@ -99,6 +100,8 @@ ALPHA_INIT = (0.1, 1.0, 0.9, math.e)
 #: True (the kernel back-constrained GPDM) measured better than kernel regression onto
 #: a freely fitted GPDM on held-back CMU trials (figures: docs/performance.md).
 DEFAULT_BACK_CONSTRAINT = True
+#: Rounds over which ``GPDM(rtol=...)`` averages the objective's relative decrease.
+RTOL_ROUNDS = 5
 #: Levenberg-Marquardt steps of :meth:`GPDM.refine` (most of the gain comes in 3-5).
 REFINE_STEPS = 5
 #: Initial Marquardt damping of :meth:`GPDM.refine`, relative to the mean curvature;
@@ -246,6 +249,12 @@ class GPDM:
         w and the log hyperparameters moved less than ``tol`` and E fell by
         less than ``tol`` over a round that ended early. 0 always runs every
         iteration.
+    rtol : float
+        Relative-change stop for the outer rounds: the fit ends
+        (``converged_``) once E fell by less than ``rtol * |E|`` per round
+        on average over the last :data:`RTOL_ROUNDS` rounds, that is once
+        the objective stops moving. 0 disables it (every round runs unless
+        ``tol`` stops the fit).
     init : {"pca", "random"}
         "pca": the paper's ``X = Y' u(:, 1:Q) diag(1/sqrt(v(1:Q)))``
         (:class:`~motiond.trainer.pca.PCALatent`; fully deterministic);
@@ -325,7 +334,8 @@ class GPDM:
         True when a KeyboardInterrupt stopped the fit; the state is then the
         best one reached (lowest objective for its w).
     converged_ : bool
-        The reference's stopping test ended the fit before ``n_rounds``.
+        The reference's stopping test (``tol``) or the relative-change stop
+        (``rtol``) ended the fit before ``n_rounds``.
     fit_seconds_ : float
         Wall time of the fit.
     params_ : (N Q + 7,) float array
@@ -364,6 +374,7 @@ class GPDM:
         kappa: float = 1e3,
         fix_rbf_variance: bool = True,
         tol: float = 1e-4,
+        rtol: float = 0.0,
         init: Literal["pca", "random"] = "pca",
         beta_init: Sequence[float] = BETA_INIT,
         alpha_init: Sequence[float] = ALPHA_INIT,
@@ -385,6 +396,7 @@ class GPDM:
         self.kappa = kappa
         self.fix_rbf_variance = fix_rbf_variance
         self.tol = tol
+        self.rtol = rtol
         self.init = init
         self.beta_init = beta_init
         self.alpha_init = alpha_init
@@ -413,6 +425,8 @@ class GPDM:
             raise SpecError(
                 f"n_latent must be between 1 and min(N, D) = {min(n, d)}, got {self.n_latent}"
             )
+        if not (np.isfinite(self.rtol) and self.rtol >= 0):
+            raise SpecError(f"rtol must be a number >= 0, got {self.rtol}")
         if not (np.isfinite(self.bc_width_scale) and self.bc_width_scale > 0):
             raise SpecError(f"bc_width_scale must be a number > 0, got {self.bc_width_scale}")
 
@@ -569,6 +583,12 @@ class GPDM:
                         float(np.max(np.abs(w_new - prev_w))),
                     )
                     if prev_f - res.fun < tol and moved < tol:
+                        converged = True
+                        break
+                # The objective stopped moving: the last rounds gained too little.
+                if self.rtol > 0 and len(history) > RTOL_ROUNDS:
+                    gained = history[-RTOL_ROUNDS - 1] - res.fun
+                    if gained < self.rtol * RTOL_ROUNDS * abs(res.fun):
                         converged = True
                         break
                 # The reference grants 10 more iterations after a round without progress.

@@ -319,7 +319,7 @@ def _exp_upper(e: FloatArray) -> None:
     as it is; column blocks keep the passes contiguous.
     """
     m = e.shape[0]
-    step = max(64, -(-m // 8))
+    step = max(128, -(-m // 8))
     for j0 in range(0, m, step):
         j1 = min(m, j0 + step)
         blk = e[:j1, j0:j1]

@@ -10,7 +10,12 @@ import pytest
 from motiond.errors import ConfigError, NotFittedError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
-from motiond.trainer.classfit import ClassModels, fit_class_models, format_summary
+from motiond.trainer.classfit import (
+    CLASS_GPDM_DEFAULTS,
+    ClassModels,
+    fit_class_models,
+    format_summary,
+)
 from motiond.trainer.segments import take_segments
 
 pytestmark = pytest.mark.data
@@ -55,6 +60,20 @@ def test_parallel_fit_equals_serial(data, serial: ClassModels) -> None:
         assert other.objective_ == model.objective_
         np.testing.assert_array_equal(other.alpha_, model.alpha_)
         np.testing.assert_array_equal(other.beta_, model.beta_)
+
+
+def test_class_fits_carry_the_scg_state_unless_told_otherwise(data, serial: ClassModels) -> None:
+    assert CLASS_GPDM_DEFAULTS["warm_start"] is True
+    assert all(m.warm_start and m.n_rounds == 3 for m in serial.models.values())
+    poses, prep = data
+    one = {"run": poses["run"]}
+    restarted = fit_class_models(
+        one, prep, max_frames=BUDGET, gpdm_params={**GPDM_PARAMS, "warm_start": False}, seed=4
+    )
+    model = restarted.models["run"]
+    assert not model.warm_start
+    # Same start and data, other search: restarting SCG every round ends elsewhere.
+    assert model.objective_ != serial.models["run"].objective_
 
 
 def test_summary_matches_the_models(data, serial: ClassModels) -> None:

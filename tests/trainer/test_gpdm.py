@@ -87,6 +87,28 @@ def test_other_optimiser_settings_also_descend(kwargs: dict[str, object]) -> Non
     assert model.objective_ < start.objective_ - 1.0
 
 
+def test_rtol_stops_the_rounds_once_the_objective_stops_moving() -> None:
+    y = _smooth_motion(seed=5)
+    full = GPDM(n_rounds=30, tol=0.0).fit(y)
+    hist = np.array(full.history_)
+    rtol = 1e-2
+    # The first round r (> RTOL_ROUNDS) whose last RTOL_ROUNDS rounds gained < rtol |E| each.
+    window = gpdm.RTOL_ROUNDS
+    slow = [
+        r
+        for r in range(window + 1, len(hist) + 1)
+        if hist[r - 1 - window] - hist[r - 1] < rtol * window * abs(hist[r - 1])
+    ]
+    assert slow, "the test needs a fit whose objective flattens within 30 rounds"
+    stopped = GPDM(n_rounds=30, tol=0.0, rtol=rtol).fit(y)
+    assert stopped.converged_
+    assert stopped.n_rounds_ == slow[0] < 30
+    assert stopped.history_ == full.history_[: slow[0]]
+    assert not full.converged_
+    with pytest.raises(SpecError, match="rtol"):
+        GPDM(rtol=-1.0).fit(y)
+
+
 def test_several_sequences_share_one_latent_space() -> None:
     seqs = [_smooth_motion(20, 5, seed=1), _smooth_motion(25, 5, seed=2, phase=1.0)]
     model = GPDM(n_rounds=5, dynamics_order=1).fit(seqs)
