@@ -17,14 +17,14 @@ only when both sides ran in one sitting, so none is printed.
 
 Modes: ``reference`` restarts SCG every round, as the reference code;
 ``warm`` carries SCG's direction and scale across the rounds
-(``warm_start=True``); ``class`` is the class fits' schedule in training
-(``warm_start=True``, 42 rounds: ``CLASS_GPDM_DEFAULTS`` and the trainer's
-``gpdm_rounds``).
+(``warm_start=True``); ``fast`` is the faster schedule of
+``motiond.trainer.classfit.FAST_GPDM_PARAMS`` (``warm_start=True``, 42
+rounds).
 
 Run from the repository root::
 
     .venv/bin/python bench/bench_gpdm.py            # 5 fits per mode
-    .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference class
+    .venv/bin/python bench/bench_gpdm.py --repeat 3 --modes reference fast
     .venv/bin/python bench/bench_gpdm.py --repeat 1 --spread 10   # rounding sensitivity
 
 BLAS is pinned to one thread (threadpoolctl) around the timed fits.
@@ -66,7 +66,7 @@ REFERENCE_EVAL_COST = "objective 5.3-8.1 ms + gradient 15.7-25.5 ms"
 MODES: dict[str, dict[str, object]] = {
     "reference": {"warm_start": False, "back_constraint": False, "n_rounds": 100},
     "warm": {"warm_start": True, "back_constraint": False, "n_rounds": 100},
-    "class": {"warm_start": True, "back_constraint": False, "n_rounds": 42},
+    "fast": {"warm_start": True, "back_constraint": False, "n_rounds": 42},
 }
 #: Rounds at which the objective-against-time curve is printed.
 CURVE_ROUNDS = (10, 20, 30, 40, 42, 50, 60, 80, 100)
@@ -114,9 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         "--modes",
         nargs="+",
         choices=sorted(MODES),
-        default=["reference", "class"],
+        default=["reference", "fast"],
         help="reference: SCG restarted every round (as the reference), 100 rounds; "
-        "warm: warm_start=True, 100 rounds; class: warm_start=True, 42 rounds",
+        "warm: warm_start=True, 100 rounds; fast: warm_start=True, 42 rounds",
     )
     parser.add_argument(
         "--spread",
@@ -140,10 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         f"reference (not measured by this run; {REFERENCE_MEASURED}): {REFERENCE_SECONDS}, "
         f"objective about {REFERENCE_OBJECTIVE}, {REFERENCE_EVALS}, {REFERENCE_EVAL_COST}"
     )
+    model = None
     with _blas_one_thread():
         for mode in args.modes:
             walls: list[float] = []
-            model = None
             curve: list[tuple[int, float, int, float, float]] = []
             for _ in range(args.repeat):
                 curve = []
@@ -197,10 +197,10 @@ def main(argv: list[str] | None = None) -> int:
                 f"max {max(finals):.4f}; at or below {REFERENCE_OBJECTIVE}: "
                 f"{sum(f <= REFERENCE_OBJECTIVE for f in finals)}/{len(finals)}"
             )
-        # Per-evaluation cost at the start and at the end of a reference-mode fit.
+        # Per-evaluation cost at the start and at the end of the last fit above.
         start = GPDM(n_rounds=0, back_constraint=False).fit(y)
-        end = GPDM(back_constraint=False).fit(y)
-        for label, m in (("initial", start), ("fitted", end)):
+        points = [("initial", start)] + ([(f"{args.modes[-1]} fit's end", model)] if model else [])
+        for label, m in points:
             cost = eval_cost(m.params_, m.problem_)
             print(f"\nobjective+gradient, {label} point: {cost * 1e6:.0f} us per evaluation")
         print(f"(reference, not measured by this run: {REFERENCE_EVAL_COST}; {REFERENCE_MEASURED})")

@@ -4,9 +4,8 @@ Every labelled AMC of ``$MOTIOND_DATA/cmu/INDEX.tsv`` (labels from the
 index) is loaded and preprocessed at 40 Hz by one Preprocessor fitted on all
 of them. Then:
 
-(a) **Whole development set.** One GPDM per class (the class fits' settings,
-    ``CLASS_GPDM_DEFAULTS``: Q = 3, 42 rounds x 10 SCG iterations, SCG's state
-    carried across rounds) on at most ``--max-frames`` frames per
+(a) **Whole development set.** One GPDM per class (default GPDM settings: Q = 3,
+    100 rounds x 10 SCG iterations) on at most ``--max-frames`` frames per
     class (contiguous segments, :mod:`motiond.trainer.segments`), two worker
     processes. The wall time counts everything from the start of the script:
     loading, preprocessing and fitting. For each class, the frames *not* used in
@@ -29,10 +28,10 @@ of them. Then:
 
 (d) **Objective against time** (``--curve LABEL``, instead of the above):
     one class at the budget, fitted with the GPDM default schedule (SCG
-    restarted every round, 100 rounds) and with the class fits' schedule
-    (``warm_start=True``, 42 rounds), printing objective, evaluations and the
-    latent scale against time. Runs with older code too, for side-by-side
-    timings of two checkouts.
+    restarted every round, 100 rounds) and with the faster schedule
+    (``classfit.FAST_GPDM_PARAMS``: ``warm_start=True``, 42 rounds),
+    printing objective, evaluations and the latent scale against time.
+    Runs with older code too, for side-by-side timings of two checkouts.
 
 Run from the repository root (about 6-9 minutes on two cores, depending on load)::
 
@@ -321,10 +320,10 @@ def extrapolate(classes: dict[str, list[FloatArray]], evaluations: float) -> Non
     )
 
 
-#: (d): the GPDM default schedule and the class fits' (``CLASS_GPDM_DEFAULTS``).
+#: (d): the GPDM default schedule and the faster one (``classfit.FAST_GPDM_PARAMS``).
 CURVE_MODES: dict[str, dict[str, object]] = {
     "reference": {"warm_start": False, "n_rounds": 100},
-    "class": {"warm_start": True, "n_rounds": 42},
+    "fast": {"warm_start": True, "n_rounds": 42},
 }
 CURVE_ROUNDS = (10, 20, 30, 40, 42, 50, 60, 80, 100)
 
@@ -372,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--verbose", action="store_true", help="log the per-class progress")
     parser.add_argument("--curve", metavar="LABEL", help="(d) only: objective against time")
     parser.add_argument(
-        "--curve-modes", nargs="+", choices=sorted(CURVE_MODES), default=["reference", "class"]
+        "--curve-modes", nargs="+", choices=sorted(CURVE_MODES), default=["reference", "fast"]
     )
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -400,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         f"(a) whole development set: one GPDM per class, at most {args.max_frames} frames each, "
-        f"the class fits' GPDM settings, n_jobs={args.n_jobs}"
+        f"default GPDM (100 rounds x 10 SCG), n_jobs={args.n_jobs}"
     )
     fitted = whole_set(classes, prep, args.max_frames, args.n_jobs)
     total = time.perf_counter() - _T_START

@@ -50,6 +50,7 @@ from motiond.types import FloatArray
 __all__ = [
     "CLASS_GPDM_DEFAULTS",
     "DEFAULT_MAX_FRAMES",
+    "FAST_GPDM_PARAMS",
     "ClassFitSummary",
     "ClassModels",
     "fit_class_models",
@@ -61,11 +62,17 @@ logger = logging.getLogger("motiond.trainer.classfit")
 #: Default frame budget per class (see ``bench/bench_training.py``).
 DEFAULT_MAX_FRAMES = 400
 
-#: GPDM settings of the class fits unless ``gpdm_params`` says otherwise: SCG's
-#: search state carried across rounds (``warm_start``) and 42 rounds, which reach
-#: the objective of 100 restarted rounds (the GPDM default) at the same latent
-#: scale in about 0.42 of the evaluations (figures: docs/performance.md); workers do not log.
-CLASS_GPDM_DEFAULTS: Mapping[str, Any] = {"log_every": 0, "warm_start": True, "n_rounds": 42}
+#: GPDM settings of the class fits unless ``gpdm_params`` says otherwise (workers do
+#: not log). :data:`FAST_GPDM_PARAMS` is the faster schedule, not the default yet.
+CLASS_GPDM_DEFAULTS: Mapping[str, Any] = {"log_every": 0}
+
+#: SCG's search state carried across rounds (``warm_start``) and 42 rounds: they
+#: end about where 100 restarted rounds (the GPDM default) do, within their
+#: rounding spread and at the same latent scale, in 0.42 of the evaluations
+#: (figures: docs/performance.md). Opt-in (``gpdm_params=FAST_GPDM_PARAMS``):
+#: such fits amplify rounding more, so a class model refitted on inputs shifted
+#: by a constant differs from the first by more than rounding after a few rounds.
+FAST_GPDM_PARAMS: Mapping[str, Any] = {"warm_start": True, "n_rounds": 42}
 
 #: GPDM constructor arguments that cannot be sent to worker processes.
 _UNSENDABLE = ("callback",)
@@ -224,8 +231,8 @@ def fit_class_models(
         Segment length and the length it may shrink to for full trial coverage.
     gpdm_params : mapping, optional
         :class:`~motiond.trainer.gpdm.GPDM` constructor arguments (default:
-        its defaults with :data:`CLASS_GPDM_DEFAULTS`: ``warm_start=True``,
-        ``n_rounds=42``, ``log_every=0``).
+        its defaults with ``log_every=0``, :data:`CLASS_GPDM_DEFAULTS`; the
+        faster schedule is :data:`FAST_GPDM_PARAMS`).
     seed : int
         Seed of the segment selection (the same for every class).
     n_jobs : int

@@ -136,7 +136,7 @@ class TrainConfig:
     hop_seconds: float = 0.25
     prototype_hop_seconds: float = 0.25
     max_frames: int = 400
-    gpdm_rounds: int = 42
+    gpdm_rounds: int = 100
     bc_width_scale: float = 0.25
     projection_centres: int = PROJECTION_CENTRES
     rejection_k: float = 5.0

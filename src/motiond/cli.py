@@ -277,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("motiond", "paper"),
         help="per-class latent spaces (motiond, default) or one shared space (paper)",
     )
-    p.add_argument("--rounds", type=int, help="GPDM optimisation rounds (42)")
+    p.add_argument("--rounds", type=int, help="GPDM optimisation rounds (100)")
     p.add_argument("--max-frames", type=int, help="GPDM frames per class (400)")
     p.add_argument("--jobs", type=int, help="parallel GPDM fits (1; -1: every core)")
     p.add_argument("--window", type=float, metavar="S", help="window length in seconds (1.0)")

@@ -12,6 +12,7 @@ from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
 from motiond.trainer.classfit import (
     CLASS_GPDM_DEFAULTS,
+    FAST_GPDM_PARAMS,
     ClassModels,
     fit_class_models,
     format_summary,
@@ -62,17 +63,18 @@ def test_parallel_fit_equals_serial(data, serial: ClassModels) -> None:
         np.testing.assert_array_equal(other.beta_, model.beta_)
 
 
-def test_class_fits_carry_the_scg_state_unless_told_otherwise(data, serial: ClassModels) -> None:
-    assert CLASS_GPDM_DEFAULTS["warm_start"] is True
-    assert all(m.warm_start and m.n_rounds == 3 for m in serial.models.values())
+def test_the_fast_schedule_is_opt_in(data, serial: ClassModels) -> None:
+    assert "warm_start" not in CLASS_GPDM_DEFAULTS
+    assert not any(m.warm_start for m in serial.models.values())
     poses, prep = data
     one = {"run": poses["run"]}
-    restarted = fit_class_models(
-        one, prep, max_frames=BUDGET, gpdm_params={**GPDM_PARAMS, "warm_start": False}, seed=4
+    fast = fit_class_models(
+        one, prep, max_frames=BUDGET, gpdm_params={**FAST_GPDM_PARAMS, "n_rounds": 3}, seed=4
     )
-    model = restarted.models["run"]
-    assert not model.warm_start
-    # Same start and data, other search: restarting SCG every round ends elsewhere.
+    model = fast.models["run"]
+    assert model.warm_start
+    assert model.n_rounds_ == 3
+    # Same start and data, other search: carrying SCG's state ends elsewhere.
     assert model.objective_ != serial.models["run"].objective_
 
 
