@@ -63,7 +63,8 @@ logger = logging.getLogger("motiond.trainer.classfit")
 DEFAULT_MAX_FRAMES = 400
 
 #: GPDM settings of the class fits unless ``gpdm_params`` says otherwise (workers do
-#: not log). :data:`FAST_GPDM_PARAMS` is the faster schedule, not the default yet.
+#: not log). :data:`FAST_GPDM_PARAMS` is the faster schedule (docs/decisions.md: why
+#: it is not the default).
 CLASS_GPDM_DEFAULTS: Mapping[str, Any] = {"log_every": 0}
 
 #: SCG's search state carried across rounds (``warm_start``) and 42 rounds: they
