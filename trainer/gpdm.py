@@ -134,8 +134,8 @@ def _least_squares_weights(k_bc: FloatArray, x: FloatArray) -> FloatArray:
     -------
     (N, Q) float array
     """
-    # LAPACK gelsd (SVD): a pose kernel is often numerically singular, and a
-    # minimum-norm A keeps the optimiser's coordinates well scaled.
+    # LAPACK gelsd (SVD): a pose kernel is often numerically singular; of the A
+    # that fit equally well it takes the smallest.
     a, _, _, _ = scipy.linalg.lstsq(k_bc, x, lapack_driver="gelsd")
     out: FloatArray = np.ascontiguousarray(a)
     return out
