@@ -110,9 +110,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--bc-width-scale", type=float, default=None, help="GPDM setting")
     parser.add_argument(
         "--crossfit-folds",
-        type=int,
         default=None,
-        help="held-out fits per class for the prototypes (0: off; default: the training default)",
+        help="comma-separated held-out fits per class for the prototypes, each a variant "
+        "sharing the class fits (0: off; default: the training default only)",
     )
     parser.add_argument(
         "--crossfit-rounds", type=int, default=None, help="rounds of each held-out fit"
@@ -126,8 +126,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
     centres = [int(c) for c in args.centres.split(",")] if args.centres else [None]
-    # Variant name -> (mode, projection_centres): one column per variant.
-    variants = {(m if c is None else f"{m}/c{c}"): (m, c) for m in mode_names for c in centres}
+    crossfits = [int(c) for c in args.crossfit_folds.split(",")] if args.crossfit_folds else [None]
+    # Variant name -> (mode, projection_centres, crossfit_folds): one column per variant.
+    variants = {
+        m + ("" if c is None else f"/c{c}") + ("" if f is None else f"/cf{f}"): (m, c, f)
+        for m in mode_names
+        for c in centres
+        for f in crossfits
+    }
     modes = list(variants)
 
     t_start = time.perf_counter()
@@ -170,12 +176,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres = variants[mode]
+            base_mode, n_centres, n_crossfit = variants[mode]
             if n_centres is not None:
                 extra["projection_centres"] = n_centres
-            for name in ("crossfit_folds", "crossfit_rounds"):
-                if getattr(args, name) is not None:
-                    extra[name] = getattr(args, name)
+            if n_crossfit is not None:
+                extra["crossfit_folds"] = n_crossfit
+            if args.crossfit_rounds is not None:
+                extra["crossfit_rounds"] = args.crossfit_rounds
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,

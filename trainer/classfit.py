@@ -48,7 +48,9 @@ from motiond.trainer.segments import (
 from motiond.types import FloatArray
 
 __all__ = [
+    "CLASS_GPDM_DEFAULTS",
     "DEFAULT_MAX_FRAMES",
+    "FAST_GPDM_PARAMS",
     "ClassFitSummary",
     "ClassModels",
     "fit_class_models",
@@ -59,6 +61,19 @@ logger = logging.getLogger("motiond.trainer.classfit")
 
 #: Default frame budget per class (see ``bench/bench_training.py``).
 DEFAULT_MAX_FRAMES = 400
+
+#: GPDM settings of the class fits unless ``gpdm_params`` says otherwise (workers do
+#: not log). :data:`FAST_GPDM_PARAMS` is the faster schedule (docs/decisions.md: why
+#: it is not the default).
+CLASS_GPDM_DEFAULTS: Mapping[str, Any] = {"log_every": 0}
+
+#: SCG's search state carried across rounds (``warm_start``) and 42 rounds: they
+#: end about where 100 restarted rounds (the GPDM default) do, within their
+#: rounding spread and at the same latent scale, in 0.42 of the evaluations
+#: (figures: docs/performance.md). Opt-in (``gpdm_params=FAST_GPDM_PARAMS``):
+#: such fits amplify rounding more, so a class model refitted on inputs shifted
+#: by a constant differs from the first by more than rounding after a few rounds.
+FAST_GPDM_PARAMS: Mapping[str, Any] = {"warm_start": True, "n_rounds": 42}
 
 #: GPDM constructor arguments that cannot be sent to worker processes.
 _UNSENDABLE = ("callback",)
@@ -147,7 +162,7 @@ def _fit_class(job: _ClassJob) -> tuple[GPDM, float]:
 
 def _gpdm_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
     """GPDM constructor arguments, checked here rather than in a worker."""
-    out: dict[str, Any] = {"log_every": 0}
+    out: dict[str, Any] = dict(CLASS_GPDM_DEFAULTS)
     out.update(params or {})
     allowed = set(inspect.signature(GPDM.__init__).parameters) - {"self"}
     unknown = sorted(set(out) - allowed)
@@ -219,7 +234,8 @@ def fit_class_models(
         Segment length and the length it may shrink to for full trial coverage.
     gpdm_params : mapping, optional
         :class:`~motiond.trainer.gpdm.GPDM` constructor arguments (default:
-        its defaults, with ``log_every=0`` since workers do not log).
+        its defaults with ``log_every=0``, :data:`CLASS_GPDM_DEFAULTS`; the
+        faster schedule is :data:`FAST_GPDM_PARAMS`).
     seed : int
         Seed of the segment selection (the same for every class).
     n_jobs : int

@@ -10,7 +10,13 @@ import pytest
 from motiond.errors import ConfigError, NotFittedError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
-from motiond.trainer.classfit import ClassModels, fit_class_models, format_summary
+from motiond.trainer.classfit import (
+    CLASS_GPDM_DEFAULTS,
+    FAST_GPDM_PARAMS,
+    ClassModels,
+    fit_class_models,
+    format_summary,
+)
 from motiond.trainer.segments import take_segments
 
 pytestmark = pytest.mark.data
@@ -55,6 +61,21 @@ def test_parallel_fit_equals_serial(data, serial: ClassModels) -> None:
         assert other.objective_ == model.objective_
         np.testing.assert_array_equal(other.alpha_, model.alpha_)
         np.testing.assert_array_equal(other.beta_, model.beta_)
+
+
+def test_the_fast_schedule_is_opt_in(data, serial: ClassModels) -> None:
+    assert "warm_start" not in CLASS_GPDM_DEFAULTS
+    assert not any(m.warm_start for m in serial.models.values())
+    poses, prep = data
+    one = {"run": poses["run"]}
+    fast = fit_class_models(
+        one, prep, max_frames=BUDGET, gpdm_params={**FAST_GPDM_PARAMS, "n_rounds": 3}, seed=4
+    )
+    model = fast.models["run"]
+    assert model.warm_start
+    assert model.n_rounds_ == 3
+    # Same start and data, other search: carrying SCG's state ends elsewhere.
+    assert model.objective_ != serial.models["run"].objective_
 
 
 def test_summary_matches_the_models(data, serial: ClassModels) -> None:
