@@ -26,6 +26,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100
     .venv/bin/python bench/bench_recognition.py --no-rejection     # accuracy without 'unknown'
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
+    .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
 """
 
 from __future__ import annotations

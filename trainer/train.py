@@ -521,8 +521,8 @@ def train(
     space_index = {space: i for i, space in enumerate(models)}
     for it in items:
         lat = run_projection(session, feats[it]).astype(np.float64)
-        for space, model in held_out.get(it.path, {}).items():
-            lat[:, space_index[space]] = model.project((feats[it] - prep.mean_) / prep.scale_)
+        for space, held in held_out.get(it.path, {}).items():
+            lat[:, space_index[space]] = held.project((feats[it] - prep.mean_) / prep.scale_)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it)
