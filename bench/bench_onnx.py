@@ -12,6 +12,14 @@ Preprocessor is fitted on CMU 16_15 so the graph has the real F = 50 input.
 The numpy path is :func:`~motiond.trainer.onnx_export.project_reference` (the
 models' own ``project``).
 
+With ``--fit`` it times, side by side in one run, the graph without and
+with the ``fit`` output (per-frame fit cost in every space, the ``fit``
+descriptor block), the latter with the GP mean on all N latent centres and
+on ``--fit-centres`` of them (:func:`~motiond.trainer.centres.reduce_reconstruction`),
+the projections first reduced to ``--projection-centres`` as ``motiond
+train`` ships them, and prints the fit output's parity against
+:func:`~motiond.trainer.onnx_export.fit_reference`.
+
 The latest figures, with the date measured, are in docs/performance.md
 ("ONNX projection").
 
@@ -19,6 +27,7 @@ Run from the repository root (about 6 s)::
 
     MOTIOND_DATA=../shared/data .venv/bin/python bench/bench_onnx.py
     .venv/bin/python bench/bench_onnx.py --classes 3 --centres 900
+    .venv/bin/python bench/bench_onnx.py --fit
 """
 
 from __future__ import annotations
@@ -36,9 +45,15 @@ from threadpoolctl import threadpool_limits
 from motiond.data import data_root
 from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
-from motiond.models.projection import load_session, run_projection
+from motiond.models.projection import load_session, run_projection, run_projection_fit
+from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.onnx_export import build_projection_graph, project_reference, save_projection
+from motiond.trainer.onnx_export import (
+    build_projection_graph,
+    fit_reference,
+    project_reference,
+    save_projection,
+)
 
 # One BLAS/OpenMP thread: the figures are those of one core. threadpoolctl reaches
 # the libraries loaded so far, so this follows the imports.
@@ -74,6 +89,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--classes", type=int, default=9)
     ap.add_argument("--centres", type=int, default=400, help="M per class")
+    ap.add_argument("--fit", action="store_true", help="time the graph with the fit output")
+    ap.add_argument("--projection-centres", type=int, default=200, help="with --fit")
+    ap.add_argument("--fit-centres", type=int, default=32, help="with --fit")
     args = ap.parse_args()
 
     spec = Preprocessor(target_rate=40.0).fit(load_motion(data_root() / "cmu/16/16_15.amc"))
@@ -83,6 +101,9 @@ def main() -> None:
         f"class{c}": GPDM(n_rounds=1, log_every=0).fit(synthetic_sequence(rng, args.centres, f))
         for c in range(args.classes)
     }
+    if args.fit:
+        fit_bench(spec, models, rng, args.projection_centres, args.fit_centres)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         path = save_projection(Path(tmp) / "projection.onnx", build_projection_graph(spec, models))
         session = load_session(path)
@@ -100,6 +121,57 @@ def main() -> None:
         t_ort = per_frame_us(lambda x32=x32: session.run(None, {"features": x32}), n)
         t_np = per_frame_us(lambda x=x: project_reference(spec, models, x), n)
         print(f"{n:>6} {t_ort:>22.2f} {t_np:>16.2f}")
+
+
+def fit_bench(
+    spec: Preprocessor,
+    models: dict[str, GPDM],
+    rng: np.random.Generator,
+    projection_centres: int,
+    fit_centres: int,
+) -> None:
+    """Graph time per frame without and with the fit output, side by side."""
+    f = len(spec.feature_names_)
+    poses = np.vstack([m.bc_centres_ + m.mean_ for m in models.values()])
+    models = {k: reduce_centres(m, poses, projection_centres)[0] for k, m in models.items()}
+    reduced, errors = {}, []
+    for k, m in models.items():
+        reduced[k], rep = reduce_reconstruction(m, poses, fit_centres)
+        errors.append(rep.rms_error)
+    graphs = {
+        "latents": build_projection_graph(spec, models),
+        "+fit, all N": build_projection_graph(spec, models, fit_output=True),
+        f"+fit, {fit_centres}": build_projection_graph(spec, reduced, fit_output=True),
+    }
+    sessions = {k: load_session(g.SerializeToString()) for k, g in graphs.items()}
+    frames = spec.mean_ + rng.normal(0, 10, (400, f))
+    centres = [m.rec_centres_.shape[0] for m in models.values()]
+    print(
+        f"C={len(models)} classes, projection on {projection_centres} centres, GP mean on "
+        f"N={min(centres)}-{max(centres)} or {fit_centres} latent centres, F={f}, Q=3; "
+        f"reduced GP mean rms error {max(errors):.3g} of its scale (worst class)"
+    )
+    for tag, ms in (("all N", models), (str(fit_centres), reduced)):
+        ref = fit_reference(spec, ms, frames)
+        out = run_projection_fit(sessions[f"+fit, {tag}"], frames)[1]
+        rel = float((np.abs(out - ref) / ref).max())
+        log = float(np.abs(np.log(out + 1e-6) - np.log(ref + 1e-6)).max())
+        print(f"fit parity ({tag}): max relative {rel:.2e}, max |log difference| {log:.2e}")
+    ref_all = fit_reference(spec, models, frames)
+    ref_red = fit_reference(spec, reduced, frames)
+    dlog = np.abs(np.log(ref_red + 1e-6) - np.log(ref_all + 1e-6))
+    print(
+        f"reduced against all N (numpy): |log cost difference| median {np.median(dlog):.2e}, "
+        f"max {dlog.max():.2e}"
+    )
+    print(f"{'batch':>6} " + " ".join(f"{k + ' us/frame':>22}" for k in sessions))
+    for n in (1, 40, 400):
+        x32 = np.ascontiguousarray(frames[:n], dtype=np.float32)
+        times = [
+            per_frame_us(lambda s=s, x32=x32: s.run(None, {"features": x32}), n)
+            for s in sessions.values()
+        ]
+        print(f"{n:>6} " + " ".join(f"{t:>22.2f}" for t in times))
 
 
 if __name__ == "__main__":

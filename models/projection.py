@@ -25,13 +25,16 @@ from numpy.typing import ArrayLike, NDArray
 from motiond.errors import BundleError, SpecError
 
 __all__ = [
+    "FIT_OUTPUT_NAME",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "INPUT_NAME",
     "METADATA_PREFIX",
     "OUTPUT_NAME",
+    "has_fit_output",
     "load_session",
     "run_projection",
+    "run_projection_fit",
     "session_metadata",
 ]
 
@@ -40,6 +43,8 @@ FORMAT_NAME = "motiond-projection"
 FORMAT_VERSION = 1
 INPUT_NAME = "features"
 OUTPUT_NAME = "latents"
+#: The optional second output: per-frame fit cost in every space.
+FIT_OUTPUT_NAME = "fit"
 #: Prefix of the graph's ``metadata_props`` keys.
 METADATA_PREFIX = "motiond."
 
@@ -109,7 +114,13 @@ def session_metadata(session: ort.InferenceSession) -> dict[str, Any]:
         "feature_names": json.loads(meta[METADATA_PREFIX + "feature_names"]),
         "latent_dims": int(meta[METADATA_PREFIX + "latent_dims"]),
         "centres": json.loads(meta[METADATA_PREFIX + "centres"]),
+        "outputs": json.loads(meta.get(METADATA_PREFIX + "outputs", json.dumps([OUTPUT_NAME]))),
     }
+
+
+def has_fit_output(session: ort.InferenceSession) -> bool:
+    """Whether a loaded projection has the ``fit`` output."""
+    return any(o.name == FIT_OUTPUT_NAME for o in session.get_outputs())
 
 
 def run_projection(session: ort.InferenceSession, features: ArrayLike) -> NDArray[np.float32]:
@@ -131,6 +142,46 @@ def run_projection(session: ort.InferenceSession, features: ArrayLike) -> NDArra
     SpecError
         ``features`` is not (N, F) with the graph's F.
     """
+    out: NDArray[np.float32] = session.run([OUTPUT_NAME], {INPUT_NAME: _frames(session, features)})[
+        0
+    ]
+    return out
+
+
+def run_projection_fit(
+    session: ort.InferenceSession, features: ArrayLike
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Run a projection with the fit output on a batch of frames: both outputs of one call.
+
+    Parameters
+    ----------
+    session : onnxruntime.InferenceSession
+        From :func:`load_session`, of a graph built with the fit output.
+    features : (N, F) float array
+        Unnormalised features (cast to float32 here).
+
+    Returns
+    -------
+    latents : (N, C, Q) float32 array
+    fit : (N, C) float32 array
+        Per-frame fit cost of every space (>= 0 up to float32 rounding).
+
+    Raises
+    ------
+    SpecError
+        ``features`` is not (N, F) with the graph's F, or the graph has no
+        fit output (re-export the bundle with the ``fit`` block).
+    """
+    if not has_fit_output(session):
+        raise SpecError(
+            "this projection has no fit output; train the bundle with the 'fit' "
+            "descriptor block, or use run_projection"
+        )
+    lat, fit = session.run([OUTPUT_NAME, FIT_OUTPUT_NAME], {INPUT_NAME: _frames(session, features)})
+    return lat, fit
+
+
+def _frames(session: ort.InferenceSession, features: ArrayLike) -> NDArray[np.float32]:
     x = np.ascontiguousarray(features, dtype=np.float32)
     f = session.get_inputs()[0].shape[1]
     if x.ndim != 2 or x.shape[1] != f:
@@ -138,5 +189,4 @@ def run_projection(session: ort.InferenceSession, features: ArrayLike) -> NDArra
             f"the projection takes (N, {f}) feature frames (the Preprocessor's features, "
             f"unnormalised), got an array of shape {x.shape}; pass one frame as frame[None, :]"
         )
-    out: NDArray[np.float32] = session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
-    return out
+    return x

@@ -15,10 +15,20 @@ described by, per latent space:
 ``centroid``
     the mean latent point of the window (where in the space the curve lies,
     which the invariants discard by design).
+``fit``
+    how well the space's GPDM explains the window's poses:
+    ``log(mean_t e(t) + 1e-6)`` over the window's W frames, ``e(t)`` the
+    per-frame fit cost (the projection graph's ``fit`` output,
+    :func:`~motiond.trainer.gpdm.fit_costs`). The floor is added, not a
+    clip, so the value stays smooth; 1e-6 lies far below the costs a GPDM
+    gives even its own training poses (0.1 and up on the CMU classes) and
+    near the float32 rounding of a frame's cost.
 
 Everything is computed from *window sums*: per space the 10 moment sums of
 the window's segments about the origin (layout
-:data:`~motiond.models.invariants.SUM_NAMES`) and the sum of its points.
+:data:`~motiond.models.invariants.SUM_NAMES`), the sum of its points and the
+sum of its frames' *extras* (per-frame values beside the latent point: the
+fit cost, E = 1; none, E = 0, without the ``fit`` block).
 :func:`window_sums` computes them for whole curves (the trainer's
 prototypes), :class:`WindowAccumulator` for many streams frame by frame with
 O(1) work per frame; both feed :func:`window_descriptors`, so batch and
@@ -53,7 +63,7 @@ do not drift further: it recomputes them from its rings every
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
@@ -73,6 +83,7 @@ from motiond.validation import check_int
 
 __all__ = [
     "BLOCKS",
+    "FIT_FLOOR",
     "SCALES",
     "DescriptorSpec",
     "WindowAccumulator",
@@ -83,7 +94,7 @@ __all__ = [
 ]
 
 #: Descriptor blocks, per latent space, in this order within a space.
-BLOCKS: Final = ("invariants", "centroid")
+BLOCKS: Final = ("invariants", "centroid", "fit")
 #: How invariants enter the descriptor.
 SCALES: Final = ("log", "raw")
 
@@ -93,6 +104,8 @@ _LOG_FLOOR: Final = 1e-12
 # Running sums are recomputed from their ring this often (frames), which
 # bounds the rounding drift of add-new/subtract-old updates.
 _RESYNC_FRAMES: Final = 1024
+#: Added to a window's mean fit cost before its log (see the module docstring).
+FIT_FLOOR: Final = 1e-6
 
 
 @dataclass(frozen=True)
@@ -135,8 +148,13 @@ class DescriptorSpec:
 
     def width(self, n_spaces: int, n_latent: int) -> int:
         """G, descriptor length for L = ``n_spaces`` spaces of Q = ``n_latent`` dims."""
-        per = {"invariants": 4, "centroid": n_latent}
+        per = {"invariants": 4, "centroid": n_latent, "fit": 1}
         return n_spaces * sum(per[b] for b in self.blocks)
+
+    @property
+    def n_extras(self) -> int:
+        """E, the per-frame extras per space the blocks need (1 with ``fit``, else 0)."""
+        return int("fit" in self.blocks)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (the bundle's manifest)."""
@@ -173,10 +191,23 @@ class WindowSums:
         Moment sums of the window's W-1 segments about the origin.
     points : (B, L, Q) float array
         Sum of the window's W latent points.
+    extras : (B, L, E) float array
+        Sum of the window's W frames' extras (E = 0, the default, when
+        there are none).
     """
 
     moments: FloatArray
     points: FloatArray
+    extras: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 0)))
+
+    def __post_init__(self) -> None:
+        b, n_sp = self.moments.shape[:2]
+        if self.extras.size == 0 and self.extras.shape[:2] != (b, n_sp):
+            object.__setattr__(self, "extras", np.zeros((b, n_sp, 0)))
+        elif self.extras.shape[:2] != (b, n_sp):
+            raise SpecError(
+                f"extras must be ({b}, {n_sp}, E) like the moments, got {self.extras.shape}"
+            )
 
 
 def _as_latents(latents: ArrayLike) -> FloatArray:
@@ -188,7 +219,31 @@ def _as_latents(latents: ArrayLike) -> FloatArray:
     return x
 
 
-def window_sums(latents: ArrayLike, window: int, hop: int, *, rule: str = "exact") -> WindowSums:
+def _as_extras(extras: ArrayLike | None, x: FloatArray) -> FloatArray:
+    """Extras ``(T, L, E)`` beside latents ``(T, L, Q)``; None: E = 0."""
+    if extras is None:
+        return np.zeros((*x.shape[:2], 0))
+    e = np.asarray(extras, dtype=np.float64)
+    if e.ndim == 2:
+        e = e[:, :, None]
+    if e.ndim != 3 or e.shape[:2] != x.shape[:2]:
+        raise SpecError(
+            f"extras must be (T, L) or (T, L, E) beside latents of shape {x.shape}, "
+            f"got shape {e.shape}"
+        )
+    if not np.isfinite(e).all():
+        raise SpecError("extras contain NaN or infinite values")
+    return e
+
+
+def window_sums(
+    latents: ArrayLike,
+    window: int,
+    hop: int,
+    *,
+    rule: str = "exact",
+    extras: ArrayLike | None = None,
+) -> WindowSums:
     """Window sums of every window of one stream's latent curves.
 
     Window j holds frames ``j*hop .. j*hop + window - 1``: the windows a
@@ -203,6 +258,9 @@ def window_sums(latents: ArrayLike, window: int, hop: int, *, rule: str = "exact
         W and the hop in frames.
     rule : str
         Discrete moment rule.
+    extras : (T, L, E) or (T, L) float array, optional
+        Per-frame values beside the latent points (the fit cost); their
+        window sums are ``extras`` of the result (E = 0 without).
 
     Returns
     -------
@@ -212,10 +270,15 @@ def window_sums(latents: ArrayLike, window: int, hop: int, *, rule: str = "exact
     w = check_int("window", window, 2)
     h = check_int("hop", hop, 1)
     x = _as_latents(latents)
+    ex = _as_extras(extras, x)
     t, n_spaces, q = x.shape
     n_win = 0 if t < w else (t - w) // h + 1
     if n_win == 0:
-        return WindowSums(np.zeros((0, n_spaces, 10)), np.zeros((0, n_spaces, q)))
+        return WindowSums(
+            np.zeros((0, n_spaces, 10)),
+            np.zeros((0, n_spaces, q)),
+            np.zeros((0, n_spaces, ex.shape[2])),
+        )
     # (L, T-1, 10) per-segment terms about the origin; prefix sums give each window.
     seg = segment_moments(np.moveaxis(x, 1, 0), rule)
     seg_prefix = np.zeros((n_spaces, t, 10))
@@ -225,7 +288,13 @@ def window_sums(latents: ArrayLike, window: int, hop: int, *, rule: str = "exact
     start = np.arange(n_win) * h
     end = start + w
     moments = np.moveaxis(seg_prefix[:, end - 1] - seg_prefix[:, start], 0, 1)
-    return WindowSums(np.ascontiguousarray(moments), pt_prefix[end] - pt_prefix[start])
+    ex_prefix = np.zeros((t + 1, n_spaces, ex.shape[2]))
+    np.cumsum(ex, axis=0, out=ex_prefix[1:])
+    return WindowSums(
+        np.ascontiguousarray(moments),
+        pt_prefix[end] - pt_prefix[start],
+        ex_prefix[end] - ex_prefix[start],
+    )
 
 
 def _log(values: FloatArray) -> FloatArray:
@@ -267,6 +336,14 @@ def window_descriptors(spec: DescriptorSpec, sums: WindowSums) -> FloatArray:
         parts.append(inv)
     if "centroid" in spec.blocks:
         parts.append(sums.points / spec.window)
+    if "fit" in spec.blocks:
+        if sums.extras.shape[2] != 1:
+            raise SpecError(
+                f"the fit block needs one extra per frame (the fit cost), got "
+                f"{sums.extras.shape[2]}; pass the projection's fit output as extras"
+            )
+        # max(., 0): a float32 cost of a perfectly explained frame can round below 0.
+        parts.append(np.log(np.maximum(sums.extras / spec.window, 0.0) + FIT_FLOOR))
     out = np.concatenate(parts, axis=2).reshape(b, -1)
     if not np.isfinite(out).all():
         raise SpecError(
@@ -306,6 +383,10 @@ class WindowAccumulator:
         ``W - 1, W - 1 + hop, ...`` (0-based, since open or reset).
     n_spaces, n_latent : int
         L and Q (Q = 3: the invariants are those of 3-D curves).
+    n_extras : int
+        E, per-frame extras per space (1 for the ``fit`` block's cost; 0,
+        the default: none). They ride with the points: the same ring,
+        running sums and resync.
     capacity : int
         Initial number of slots (grows by doubling).
     rule : str
@@ -319,6 +400,7 @@ class WindowAccumulator:
         n_spaces: int,
         n_latent: int = 3,
         *,
+        n_extras: int = 0,
         capacity: int = 64,
         rule: str = "exact",
     ) -> None:
@@ -330,6 +412,7 @@ class WindowAccumulator:
                 f"n_latent must be 3 (the invariants are those of 3-D curves), got {n_latent!r}"
             )
         self.n_latent = 3
+        self.n_extras = check_int("n_extras", n_extras, 0)
         if rule not in RULES:
             raise SpecError(f"rule must be one of {RULES}, got {rule!r}")
         self.rule = rule
@@ -337,7 +420,8 @@ class WindowAccumulator:
         self._alloc(check_int("capacity", capacity, 1))
 
     def _alloc(self, cap: int) -> None:
-        w, n_sp, q = self.window, self.n_spaces, self.n_latent
+        # The point ring and sums hold each frame's Q coordinates and then its E extras.
+        w, n_sp, q = self.window, self.n_spaces, self.n_latent + self.n_extras
 
         def grow(old: NDArray[Any] | None, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
             new = np.zeros((cap, *shape), dtype=dtype)
@@ -375,7 +459,9 @@ class WindowAccumulator:
         self._seg_sum[slot] = 0.0
         self._pt_sum[slot] = 0.0
 
-    def update(self, slots: ArrayLike, latents: ArrayLike) -> tuple[IntArray, WindowSums]:
+    def update(
+        self, slots: ArrayLike, latents: ArrayLike, extras: ArrayLike | None = None
+    ) -> tuple[IntArray, WindowSums]:
         """Append one latent frame per row; return the windows completed.
 
         Parameters
@@ -384,6 +470,8 @@ class WindowAccumulator:
             The slot of each row; a slot may repeat, its rows in time order.
             Slots must have been :meth:`reset` (opened) first.
         latents : (B, L, Q) float array
+        extras : (B, L, E) or (B, L) float array, optional
+            Per-row extras (E = ``n_extras``; omit when 0).
 
         Returns
         -------
@@ -392,13 +480,21 @@ class WindowAccumulator:
         sums : WindowSums
             The n windows' sums, row for row.
         """
-        rows, _, sums = self.update_with_ends(slots, latents)
+        rows, _, sums = self.update_with_ends(slots, latents, extras)
         return rows, sums
 
     def update_with_ends(
-        self, slots: ArrayLike, latents: ArrayLike
+        self, slots: ArrayLike, latents: ArrayLike, extras: ArrayLike | None = None
     ) -> tuple[IntArray, IntArray, WindowSums]:
         """:meth:`update`, also returning where in its slot each completed window ends.
+
+        Parameters
+        ----------
+        slots : (B,) int array
+        latents : (B, L, Q) float array
+        extras : (B, L, E) or (B, L) float array, optional
+            Each row's extras; required when ``n_extras`` > 0, refused
+            otherwise.
 
         Returns
         -------
@@ -415,12 +511,25 @@ class WindowAccumulator:
                 f"expected {s.shape[0]} rows of ({self.n_spaces}, {self.n_latent}) latents, "
                 f"got shape {x.shape}"
             )
+        if (extras is None) != (self.n_extras == 0):
+            raise SpecError(
+                f"this accumulator takes {self.n_extras} extras per space; "
+                + ("pass extras (the projection's fit output)" if extras is None else "pass none")
+            )
+        ex = _as_extras(extras, x)
+        if ex.shape[2] != self.n_extras:
+            raise SpecError(f"expected {self.n_extras} extras per space, got {ex.shape[2]}")
+        n_lat = self.n_latent
         if s.size and (s.min() < 0 or s.max() >= self._cap):
             raise SpecError(f"slots must be opened (reset) before update; got {s.max()}")
-        n_sp, q, w = self.n_spaces, self.n_latent, self.window
+        n_sp, q, w = self.n_spaces, n_lat + self.n_extras, self.window
         if s.size == 0:
-            empty = WindowSums(np.zeros((0, n_sp, 10)), np.zeros((0, n_sp, q)))
+            empty = WindowSums(
+                np.zeros((0, n_sp, 10)), np.zeros((0, n_sp, n_lat)), np.zeros((0, n_sp, q - n_lat))
+            )
             return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), empty
+        if self.n_extras:
+            x = np.concatenate([x, ex], axis=2)
         # Slot-major order, each slot's rows in time order: then a slot's frames of this
         # call are consecutive rows and every running sum is one segmented cumsum.
         order = np.argsort(s, kind="stable")
@@ -482,7 +591,8 @@ class WindowAccumulator:
         done = np.flatnonzero((k1 >= w) & ((k1 - w) % self.hop == 0))
         rows_in = order[done]
         back = np.argsort(rows_in, kind="stable")  # input order
-        sums = WindowSums(seg_run[done][back], pt_run[done][back])
+        pts = pt_run[done][back]
+        sums = WindowSums(seg_run[done][back], pts[..., :n_lat], pts[..., n_lat:])
         return rows_in[back], k[done][back], sums
 
     @staticmethod

@@ -25,6 +25,16 @@ The reduced GPDM's :meth:`~motiond.trainer.gpdm.GPDM.project` is the
 reduced map; the bundle's graph, prototypes and thresholds are all built
 from it, so training and serving still agree exactly. Only the fitted
 latents ``X_`` (``latents.npz``) keep the full map's values.
+
+:func:`reduce_reconstruction` does the same to the GP mean
+``reconstruct(x*) = mean_ + k(x*, X_) rec_weights_`` that the ``fit``
+descriptor block evaluates for every frame in every space (the graph's
+``fit`` output): with all N latent centres and D output columns it would
+cost about twice the projection, while the latent kernel of a 3-D curve
+is spanned by a few dozen of them. Its centres are picked from ``X_`` by
+greedy pivoted Cholesky of ``rbf(X_, X_)`` and the ``(M, D)`` weights refit
+by least squares to the full GP mean at the (reduced) projections of the
+fitting poses, the points the graph evaluates it at.
 """
 
 from __future__ import annotations
@@ -37,10 +47,15 @@ from numpy.typing import ArrayLike
 
 from motiond.errors import ConfigError, NotFittedError
 from motiond.trainer.gpdm import GPDM
-from motiond.trainer.kernels import pose_kernel
+from motiond.trainer.kernels import pose_kernel, rbf
 from motiond.types import IntArray
 
-__all__ = ["CentreReduction", "pivoted_cholesky_order", "reduce_centres"]
+__all__ = [
+    "CentreReduction",
+    "pivoted_cholesky_order",
+    "reduce_centres",
+    "reduce_reconstruction",
+]
 
 # Residual kernel diagonal (the kernel's diagonal is 1) below which the centres
 # kept already span every other one to rounding: more would add nothing.
@@ -164,6 +179,80 @@ def reduce_centres(model: GPDM, poses: ArrayLike, max_centres: int) -> tuple[GPD
     reduced = copy.copy(model)
     reduced.bc_centres_ = np.ascontiguousarray(centres[keep])
     reduced.bc_weights_ = np.ascontiguousarray(weights)
+    report = CentreReduction(
+        n,
+        int(keep.size),
+        float(np.sqrt(np.mean(diff**2))) / scale,
+        float(np.abs(diff).max()) / scale,
+    )
+    return reduced, report
+
+
+def reduce_reconstruction(
+    model: GPDM, poses: ArrayLike, max_centres: int
+) -> tuple[GPDM, CentreReduction]:
+    """A copy of ``model`` whose GP mean uses at most ``max_centres`` latent centres.
+
+    Parameters
+    ----------
+    model : GPDM
+        Fitted (its projection possibly reduced by :func:`reduce_centres`
+        already: the weights are fitted at ``model.project(poses)``); left
+        unchanged.
+    poses : (P, D) float array
+        Poses, not centred, whose projections the reduced GP mean is fitted
+        at; P >= ``max_centres``. Include other classes' poses: the daemon
+        evaluates every space's fit on every frame.
+    max_centres : int
+        M >= 1. A GPDM with at most M latent centres is returned as it is.
+
+    Returns
+    -------
+    model : GPDM
+        A shallow copy with new ``rec_centres_`` (M, Q), a subset of ``X_``,
+        and ``rec_weights_`` (M, D); or ``model`` itself.
+    report : CentreReduction
+        Errors of the weighted reconstruction ``w * f(x*)`` over the fitting
+        poses, relative to its standard deviation.
+
+    Raises
+    ------
+    ConfigError
+        ``max_centres`` < 1, or fewer poses than centres to fit.
+    NotFittedError
+        An unfitted GPDM.
+    """
+    if not isinstance(max_centres, int) or isinstance(max_centres, bool) or max_centres < 1:
+        raise ConfigError(f"max_centres must be a positive integer, got {max_centres!r}")
+    if not hasattr(model, "rec_centres_"):
+        raise NotFittedError("reduce_reconstruction needs a fitted GPDM; call fit() first")
+    centres = model.rec_centres_
+    n = centres.shape[0]
+    if n <= max_centres:
+        return model, CentreReduction(n, n, 0.0, 0.0)
+    y = np.asarray(poses, dtype=np.float64)
+    if y.ndim != 2 or y.shape[1] != model.mean_.shape[0]:
+        raise ConfigError(
+            f"poses must be (P, {model.mean_.shape[0]}) like the model's training poses, "
+            f"got shape {y.shape}"
+        )
+    if y.shape[0] < max_centres:
+        raise ConfigError(
+            f"{y.shape[0]} poses cannot fit the weights of {max_centres} centres; "
+            "pass at least as many poses as centres"
+        )
+    beta = model.beta_
+    keep = pivoted_cholesky_order(rbf(centres, None, beta), max_centres)
+    x = model.project(y)
+    full = rbf(x, centres, beta) @ model.rec_weights_
+    design = rbf(x, centres[keep], beta)
+    # Column by column, so the cost's channel weights w_d would not change the solution.
+    weights, *_ = np.linalg.lstsq(design, full, rcond=None)
+    diff = (design @ weights - full) * model.w_
+    scale = float((full * model.w_).std()) or 1.0
+    reduced = copy.copy(model)
+    reduced.rec_centres_ = np.ascontiguousarray(centres[keep])
+    reduced.rec_weights_ = np.ascontiguousarray(weights)
     report = CentreReduction(
         n,
         int(keep.size),

@@ -85,6 +85,7 @@ __all__ = [
     "GPDM",
     "REFINE_STEPS",
     "RoundInfo",
+    "fit_costs",
 ]
 
 logger = logging.getLogger("motiond.trainer.gpdm")
@@ -309,9 +310,12 @@ class GPDM:
     projection_ : {"bc", "kr"}
         How :meth:`project` was made: "bc", the back-constraint that made
         ``X_`` (exact on training poses); "kr", kernel regression onto ``X_``.
+    rec_centres_ : (N, Q) float array
+        The latent centres of the GP mean: ``X_`` after a fit, a subset of it
+        after :func:`~motiond.trainer.centres.reduce_reconstruction`.
     rec_weights_ : (N, D) float array
         ``K_Y^-1 Y`` (Y centred) of the GP mean ``reconstruct(x*) = mean_ +
-        k(x*, X_) rec_weights_``.
+        k(x*, rec_centres_) rec_weights_``.
     """
 
     def __init__(
@@ -533,6 +537,7 @@ class GPDM:
         self.projection_ = "bc" if k_bc is not None else "kr"
         # The GP mean's weights, once: reconstruct() and refine() then cost a kernel row.
         self.rec_weights_ = ridge_solve(rbf(x, None, beta), yc, 1.0 / beta[2])
+        self.rec_centres_ = x
         self.X_ = x
         self.beta_ = beta
         self.alpha_ = alpha
@@ -593,6 +598,10 @@ class GPDM:
     def reconstruct(self, latents: ArrayLike) -> FloatArray:
         """GP mean poses of latent points: ``mean_ + k(x*, X) K_Y^-1 Y``.
 
+        That is ``mean_ + k(x*, rec_centres_) rec_weights_``: the fitted
+        ``X_`` and weights, or the fewer ones of
+        :func:`~motiond.trainer.centres.reduce_reconstruction`.
+
         Parameters
         ----------
         latents : (M, Q) float array
@@ -603,7 +612,7 @@ class GPDM:
         """
         self._check_fitted()
         xs = self._latents(latents)
-        out: FloatArray = rbf(xs, self.X_, self.beta_) @ self.rec_weights_ + self.mean_
+        out: FloatArray = rbf(xs, self.rec_centres_, self.beta_) @ self.rec_weights_ + self.mean_
         return out
 
     def project(self, poses: ArrayLike) -> FloatArray:
@@ -699,7 +708,8 @@ class GPDM:
             raise SpecError(f"n_steps must be >= 0, got {n_steps}")
         target = (ys - self.mean_) * self.w_
         bw = self.rec_weights_ * self.w_  # weighted residual r = target - k(x, X) bw
-        cost, grad, hess = _refine_terms(x, target, self.X_, self.beta_, bw)
+        centres = self.rec_centres_
+        cost, grad, hess = _refine_terms(x, target, centres, self.beta_, bw)
         q = x.shape[1]
         damping = np.full(x.shape[0], _REFINE_DAMPING)
         eye = np.eye(q)
@@ -717,11 +727,35 @@ class GPDM:
                 length = np.linalg.norm(step, axis=1)
                 step *= np.minimum(1.0, max_step / length)[:, None]
                 trial = x + step
-                c_new, g_new, h_new = _refine_terms(trial, target, self.X_, self.beta_, bw)
+                c_new, g_new, h_new = _refine_terms(trial, target, centres, self.beta_, bw)
             ok = c_new < cost  # False for NaN: a failed step is simply rejected
             x[ok], cost[ok], grad[ok], hess[ok] = trial[ok], c_new[ok], g_new[ok], h_new[ok]
             damping = np.where(ok, damping / 3.0, damping * 10.0)
         return x
+
+
+def fit_costs(model: GPDM, poses: ArrayLike) -> FloatArray:
+    """Per-frame fit cost ``e(t) = reconstruction_cost(y_t, project(y_t))`` of a fitted GPDM.
+
+    How badly the GPDM explains each pose through its own projection and GP
+    mean: the ``fit`` descriptor block's per-frame value, what the
+    projection graph's ``fit`` output computes in float32 (with the GPDM's
+    centres as they are, reduced or not), here in float64.
+
+    Parameters
+    ----------
+    model : GPDM
+        Fitted.
+    poses : (T, D) float array
+        Preprocessed like the training poses, not centred (what
+        :meth:`GPDM.project` takes).
+
+    Returns
+    -------
+    (T,) float array
+        ``1/2 sum_d w_d^2 (y_td - f_d(project(y_t)))^2``, >= 0.
+    """
+    return model.reconstruction_cost(poses, model.project(poses))
 
 
 def _refine_terms(

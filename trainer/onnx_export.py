@@ -68,18 +68,20 @@ from onnx import TensorProto, helper, numpy_helper
 from motiond.errors import NotFittedError, SpecError
 from motiond.models.preprocess import Preprocessor
 from motiond.models.projection import (
+    FIT_OUTPUT_NAME,
     FORMAT_NAME,
     FORMAT_VERSION,
     INPUT_NAME,
     METADATA_PREFIX,
     OUTPUT_NAME,
 )
-from motiond.trainer.gpdm import GPDM
+from motiond.trainer.gpdm import GPDM, fit_costs
 from motiond.types import FloatArray
 
 __all__ = [
     "DEFAULT_OPSET",
     "build_projection_graph",
+    "fit_reference",
     "project_reference",
     "save_projection",
 ]
@@ -128,6 +130,7 @@ def build_projection_graph(
     preprocessor: Preprocessor,
     models: Mapping[str, GPDM],
     *,
+    fit_output: bool = False,
     opset: int = DEFAULT_OPSET,
 ) -> onnx.ModelProto:
     """The ONNX model ``(N, F) unnormalised features -> (N, L, Q) latents`` of all L spaces.
@@ -141,6 +144,10 @@ def build_projection_graph(
         The GPDM of every space (a class GPDM per class, or the one shared
         GPDM), in the output's order; all take F features and have the
         same Q.
+    fit_output : bool
+        Also compute the second output ``fit`` ``(N, L)``, every space's
+        per-frame fit cost (:func:`~motiond.trainer.gpdm.fit_costs`); off by
+        default, which gives the one-output graph of earlier bundles.
     opset : int
         ONNX opset (default :data:`DEFAULT_OPSET`; >= 13 needed).
 
@@ -165,6 +172,13 @@ def build_projection_graph(
     # Each GPDM's mean folded into its centres, in float64 before the one rounding to float32.
     centres = [m.bc_centres_ + m.mean_ for m in models.values()]
     sizes = [c.shape[0] for c in centres]
+    if fit_output:
+        missing = [k for k, m in models.items() if not hasattr(m, "rec_centres_")]
+        if missing:
+            raise NotFittedError(
+                f"the GPDMs of spaces {missing} have no GP mean (rec_centres_); "
+                "fit them with this motiond"
+            )
     initializers = [
         _f32("preprocess_mean", preprocessor.mean_),
         _f32("preprocess_scale", preprocessor.scale_),
@@ -211,11 +225,19 @@ def build_projection_graph(
     nodes.append(
         helper.make_node("Reshape", ["latents_flat", "output_shape"], [OUTPUT_NAME], name="reshape")
     )
+    outputs = [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", len(labels), q])]
+    if fit_output:
+        fit_inits, fit_nodes = _fit_nodes(list(models.values()), f)
+        initializers += fit_inits
+        nodes += fit_nodes
+        outputs.append(
+            helper.make_tensor_value_info(FIT_OUTPUT_NAME, TensorProto.FLOAT, ["N", len(labels)])
+        )
     graph = helper.make_graph(
         nodes,
         "motiond_projection",
         [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", f])],
-        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", len(labels), q])],
+        outputs,
         initializer=initializers,
     )
     opset_id = helper.make_opsetid("", opset)
@@ -237,11 +259,92 @@ def build_projection_graph(
         "feature_names": json.dumps(list(preprocessor.feature_names_)),
         "latent_dims": str(q),
         "centres": json.dumps(sizes),
+        "outputs": json.dumps([OUTPUT_NAME, FIT_OUTPUT_NAME] if fit_output else [OUTPUT_NAME]),
         "input": "features before centring and scaling: PreprocessStream(normalize=False) output",
     }
     helper.set_model_props(model, {METADATA_PREFIX + k: v for k, v in meta.items()})
     onnx.checker.check_model(model, full_check=True)
     return model
+
+
+def _fit_nodes(models: list[GPDM], f: int) -> tuple[list[TensorProto], list[onnx.NodeProto]]:
+    """Initializers and nodes of the ``fit`` output from the ``(N, L, Q)`` latents.
+
+    All L spaces in one batched pass (space-major ``(L, N, .)`` arrays), not
+    one chain of nodes per space: with a few dozen latent centres per space
+    the per-node work is small and L chains would cost more in node
+    overhead than in arithmetic. Spaces with fewer than the most centres M
+    are padded with centres of weight 0.
+    """
+    half = np.sqrt(0.5)  # folded into both sides of the residual: sum r^2 is then the cost
+    n_sp, q = len(models), models[0].rec_centres_.shape[1]
+    m_max = max(m.rec_centres_.shape[0] for m in models)
+    ew = np.zeros((n_sp, q + 1, m_max))
+    eb = np.zeros((n_sp, 1, m_max))
+    rw = np.zeros((n_sp, m_max, f))
+    rb = np.zeros((n_sp, 1, f))
+    sw = np.zeros((n_sp, 1, f))
+    for i, m in enumerate(models):
+        beta1, beta2 = float(m.beta_[0]), float(m.beta_[1])
+        r = m.rec_centres_
+        k = r.shape[0]
+        # The exponent -beta1/2 |x - r_j|^2 from [x, |x|^2], as for the poses.
+        ew[i, :q, :k] = beta1 * r.T
+        ew[i, q, :k] = -0.5 * beta1
+        eb[i, 0, :k] = -0.5 * beta1 * np.einsum("ij,ij->i", r, r)
+        # sqrt(1/2) w (mean + beta2 k' V): the weighted GP mean.
+        rw[i, :k] = half * beta2 * m.rec_weights_ * m.w_
+        rb[i, 0] = half * m.mean_ * m.w_
+        sw[i, 0] = half * m.w_
+    inits = [
+        _f32("rec_exponent_weights", ew),
+        _f32("rec_exponent_bias", eb),
+        _f32("rec_weights", rw),
+        _f32("rec_bias", rb),
+        _f32("fit_scale", sw),
+        _i64("latent_axes", [2]),
+    ]
+    nodes = [
+        helper.make_node("Transpose", [OUTPUT_NAME], ["x_spaces"], name="x_spaces", perm=[1, 0, 2]),
+        helper.make_node(
+            "ReduceSumSquare",
+            ["x_spaces", "latent_axes"],
+            ["x_sq_norm"],
+            name="x_sq_norm",
+            keepdims=1,
+        ),
+        helper.make_node("Concat", ["x_spaces", "x_sq_norm"], ["x_aug"], name="x_augment", axis=2),
+        helper.make_node(
+            "MatMul", ["x_aug", "rec_exponent_weights"], ["rec_exponent_mm"], name="rec_exponent"
+        ),
+        helper.make_node(
+            "Add",
+            ["rec_exponent_mm", "rec_exponent_bias"],
+            ["rec_exponent_raw"],
+            name="rec_exponent_bias",
+        ),
+        helper.make_node(
+            "Min", ["rec_exponent_raw", "zero"], ["rec_exponent_clipped"], name="rec_clip"
+        ),
+        helper.make_node("Exp", ["rec_exponent_clipped"], ["rec_kernel"], name="rec_kernel"),
+        helper.make_node("MatMul", ["rec_kernel", "rec_weights"], ["rec_mm"], name="reconstruct"),
+        helper.make_node(
+            "Add", ["rec_mm", "rec_bias"], ["reconstructions"], name="reconstruct_bias"
+        ),
+        helper.make_node("Mul", ["z", "fit_scale"], ["fit_target"], name="fit_target"),
+        helper.make_node(
+            "Sub", ["fit_target", "reconstructions"], ["fit_residual"], name="fit_residual"
+        ),
+        helper.make_node(
+            "ReduceSumSquare",
+            ["fit_residual", "latent_axes"],
+            ["fit_spaces"],
+            name="fit_spaces",
+            keepdims=0,
+        ),
+        helper.make_node("Transpose", ["fit_spaces"], [FIT_OUTPUT_NAME], name="fit", perm=[1, 0]),
+    ]
+    return inits, nodes
 
 
 def project_reference(
@@ -272,3 +375,27 @@ def save_projection(path: str | Path, model: onnx.ModelProto) -> Path:
     p = Path(path)
     onnx.save_model(model, str(p))
     return p
+
+
+def fit_reference(
+    preprocessor: Preprocessor, models: Mapping[str, GPDM], features: ArrayLike
+) -> FloatArray:
+    """What the graph's ``fit`` output computes, through the GPDMs' numpy code (float64).
+
+    Parameters
+    ----------
+    preprocessor : Preprocessor
+    models : mapping of L space names to fitted GPDM
+    features : (N, F) float array
+        Unnormalised features, as the graph's input.
+
+    Returns
+    -------
+    (N, L) float array
+        ``[:, c]`` is :func:`~motiond.trainer.gpdm.fit_costs` of space c's
+        GPDM on ``(features - mean_) / scale_``.
+    """
+    _check_inputs(preprocessor, models)
+    x = np.asarray(features, dtype=np.float64)
+    z = (x - preprocessor.mean_) / preprocessor.scale_
+    return np.stack([fit_costs(m, z) for m in models.values()], axis=1)
