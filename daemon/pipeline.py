@@ -262,7 +262,12 @@ class Pipeline:
         )
         self._prep = MultiStreamPreprocessor(model.preprocessor, normalize=False)
         self._acc = WindowAccumulator(
-            self.window, self.hop, len(model.spaces), model.n_latent, rule=spec.rule
+            self.window,
+            self.hop,
+            len(model.spaces),
+            model.n_latent,
+            n_extras=spec.n_extras,
+            rule=spec.rule,
         )
         self._streams: dict[str, _Stream] = {}
         self._free: list[int] = []
@@ -587,9 +592,9 @@ class Pipeline:
         out_slots, feats = self._prep.update(slots, raw)
         if out_slots.size == 0:
             return []
-        latents = self._project(feats, stats)
+        latents, fit = self._project(feats, stats)
         # `ends`: where in its stream each window ends (the window's time span).
-        rows, ends, sums = self._acc.update_with_ends(out_slots, latents)
+        rows, ends, sums = self._acc.update_with_ends(out_slots, latents, fit)
         return self._classify(out_slots[rows], ends, sums, stats)
 
     def _classify(
@@ -668,16 +673,28 @@ class Pipeline:
                 return lab
         return UNKNOWN
 
-    def _project(self, feats: FloatArray, stats: BatchStats) -> FloatArray:
+    def _project(
+        self, feats: FloatArray, stats: BatchStats
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """Latents ``(N, L, Q)`` of feature frames and, with the fit block, their fit ``(N, L)``."""
         step = self.settings.batch_max_frames
-        parts = []
+        with_fit = self.model.uses_fit
+        parts, fits = [], []
         for i in range(0, feats.shape[0], step):
             chunk = feats[i : i + step]
             t0 = time.perf_counter()
-            parts.append(self.model.project(chunk))
+            if with_fit:
+                lat, fit = self.model.project_with_fit(chunk)
+                fits.append(fit)
+            else:
+                lat = self.model.project(chunk)
+            parts.append(lat)
             stats.inference_seconds.append(time.perf_counter() - t0)
             stats.inference_frames.append(int(chunk.shape[0]))
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+        latents = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        if not with_fit:
+            return latents, None
+        return latents, fits[0] if len(fits) == 1 else np.concatenate(fits)
 
     def flush(self, stream: str) -> tuple[list[Prediction], BatchStats]:
         """End a stream: its resampler's last frames, their windows; then close it.
@@ -692,9 +709,9 @@ class Pipeline:
         tail = self._prep.flush(st.slot)
         preds: list[Prediction] = []
         if tail.shape[0]:
-            latents = self._project(tail, stats)
+            latents, fit = self._project(tail, stats)
             slots = np.full(tail.shape[0], st.slot, dtype=np.intp)
-            rows, ends, sums = self._acc.update_with_ends(slots, latents)
+            rows, ends, sums = self._acc.update_with_ends(slots, latents, fit)
             preds = self._classify(slots[rows], ends, sums, stats)
         self.close(stream)
         return preds, stats

@@ -24,7 +24,13 @@ from motiond.errors import BundleError, MotiondError
 from motiond.models.bundle import npz_to_arrays, read_bundle
 from motiond.models.matching import PrototypeMatcher
 from motiond.models.preprocess import Preprocessor
-from motiond.models.projection import load_session, run_projection, session_metadata
+from motiond.models.projection import (
+    has_fit_output,
+    load_session,
+    run_projection,
+    run_projection_fit,
+    session_metadata,
+)
 from motiond.models.recognition import DescriptorSpec
 from motiond.types import FloatArray
 
@@ -61,7 +67,8 @@ class Recogniser:
     matcher : PrototypeMatcher
         Prototypes, normalisation and thresholds.
     session : onnxruntime.InferenceSession
-        ``(N, F)`` features -> ``(N, L, Q)`` latents.
+        ``(N, F)`` features -> ``(N, L, Q)`` latents (and the ``(N, L)``
+        per-frame fit costs when ``spec`` has the ``fit`` block).
     spaces : tuple of str
         The L latent spaces, in the graph's output order.
     input_rate : float
@@ -125,6 +132,32 @@ class Recogniser:
         """
         return run_projection(self.session, features).astype(np.float64)
 
+    @property
+    def uses_fit(self) -> bool:
+        """Whether the descriptors have the ``fit`` block (the graph's second output feeds it)."""
+        return "fit" in self.spec.blocks
+
+    def project_with_fit(self, features: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Latent points and per-frame fit costs of feature frames, one onnxruntime call.
+
+        Parameters
+        ----------
+        features : (N, F) float array
+            Unnormalised features.
+
+        Returns
+        -------
+        latents : (N, L, Q) float array
+        fit : (N, L) float array
+
+        Raises
+        ------
+        SpecError
+            The bundle's graph has no fit output.
+        """
+        lat, fit = run_projection_fit(self.session, features)
+        return lat.astype(np.float64), fit.astype(np.float64)
+
 
 def _fail(root: Path, what: str, exc: Exception | None = None) -> BundleError:
     extra = f" ({exc})" if exc is not None else ""
@@ -173,6 +206,10 @@ def recogniser_from_files(
         raise _fail(root, "projection.onnx takes other features than preprocess.json emits")
     if int(meta["latent_dims"]) != q:
         raise _fail(root, f"projection.onnx has Q = {meta['latent_dims']}, the manifest {q}")
+    if "fit" in spec.blocks and not has_fit_output(session):
+        raise _fail(
+            root, "the descriptors have the fit block but projection.onnx has no fit output"
+        )
     width = spec.width(len(spaces), q)
     if matcher.prototypes_.shape[1] != width:
         raise _fail(

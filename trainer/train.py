@@ -49,7 +49,7 @@ from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.matching import PrototypeMatcher
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
-from motiond.models.projection import load_session, run_projection
+from motiond.models.projection import load_session, run_projection, run_projection_fit
 from motiond.models.recogniser import (
     MANIFEST_KIND,
     PREPROCESS_FILE,
@@ -58,8 +58,8 @@ from motiond.models.recogniser import (
     Recogniser,
     recogniser_from_files,
 )
-from motiond.models.recognition import DescriptorSpec, window_descriptors, window_sums
-from motiond.trainer.centres import reduce_centres
+from motiond.models.recognition import BLOCKS, DescriptorSpec, window_descriptors, window_sums
+from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.labelled import LabelledFile
@@ -79,6 +79,8 @@ logger = logging.getLogger("motiond.trainer.train")
 MODES = ("motiond", "paper")
 #: Default of ``TrainConfig.projection_centres`` (docs/training.md says why).
 PROJECTION_CENTRES = 200
+#: Default of ``TrainConfig.fit_centres`` (docs/training.md says why).
+FIT_CENTRES = 32
 # Most poses the reduced projections are fitted on (an even subsample beyond).
 _REDUCE_FIT_POSES = 20_000
 SHARED_SPACE = "shared"
@@ -108,6 +110,16 @@ class TrainConfig:
     projection_centres : int
         Most back-constraint centres per class in the exported projection
         (:func:`~motiond.trainer.centres.reduce_centres`; 0: all of them).
+    descriptor_blocks : tuple of str
+        Descriptor blocks per space, among
+        :data:`~motiond.models.recognition.BLOCKS` (empty, the default: the
+        mode's own, ``invariants`` and ``centroid`` in ``motiond`` mode,
+        ``invariants`` in ``paper`` mode). With ``fit`` the graph gets its
+        fit output.
+    fit_centres : int
+        Most latent centres of each GP mean in the graph's fit output
+        (:func:`~motiond.trainer.centres.reduce_reconstruction`; 0: all of
+        them); used only with the ``fit`` block.
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
     smoothing_windows : int
@@ -139,6 +151,8 @@ class TrainConfig:
     gpdm_rounds: int = 100
     bc_width_scale: float = 0.25
     projection_centres: int = PROJECTION_CENTRES
+    descriptor_blocks: tuple[str, ...] = ()
+    fit_centres: int = FIT_CENTRES
     rejection_k: float = 5.0
     smoothing_windows: int = 5
     seed: int = 0
@@ -159,6 +173,15 @@ class TrainConfig:
         ):
             raise ConfigError(f"exclude_joints must be a list of joint names, got {joints!r}")
         object.__setattr__(self, "exclude_joints", tuple(joints))  # a TOML list, kept as tuple
+        blocks = self.descriptor_blocks
+        if not isinstance(blocks, list | tuple) or any(b not in BLOCKS for b in blocks):
+            raise ConfigError(
+                f"descriptor_blocks must be a list of names among {list(BLOCKS)} "
+                f"(empty: the mode's default), got {blocks!r}"
+            )
+        if len(set(blocks)) != len(blocks):
+            raise ConfigError(f"descriptor_blocks names a block twice: {list(blocks)}")
+        object.__setattr__(self, "descriptor_blocks", tuple(blocks))
         for name in (
             "rate",
             "window_seconds",
@@ -174,10 +197,17 @@ class TrainConfig:
                 f"window_seconds={self.window_seconds} at {self.rate} Hz gives "
                 f"{self.window_frames} frames; a window needs at least 2"
             )
-        counts = ("max_frames", "gpdm_rounds", "n_jobs", "smoothing_windows", "projection_centres")
+        counts = (
+            "max_frames",
+            "gpdm_rounds",
+            "n_jobs",
+            "smoothing_windows",
+            "projection_centres",
+            "fit_centres",
+        )
         for name in counts:
             v = getattr(self, name)
-            low = {"n_jobs": -(2**31), "projection_centres": 0}.get(name, 1)
+            low = {"n_jobs": -(2**31), "projection_centres": 0, "fit_centres": 0}.get(name, 1)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         k = self.rejection_k
@@ -209,12 +239,12 @@ class TrainConfig:
         return max(1, round(self.prototype_hop_seconds * self.rate))
 
     def descriptor_spec(self) -> DescriptorSpec:
-        """The descriptor of this mode."""
+        """The descriptor of this mode (and ``descriptor_blocks``)."""
         if self.mode == "paper":
-            return DescriptorSpec(self.window_frames, self.hop_frames, ("invariants",), "raw")
-        return DescriptorSpec(
-            self.window_frames, self.hop_frames, ("invariants", "centroid"), "log"
-        )
+            blocks = self.descriptor_blocks or ("invariants",)
+            return DescriptorSpec(self.window_frames, self.hop_frames, blocks, "raw")
+        blocks = self.descriptor_blocks or ("invariants", "centroid")
+        return DescriptorSpec(self.window_frames, self.hop_frames, blocks, "log")
 
     @property
     def normalization(self) -> str:
@@ -402,9 +432,14 @@ def train(
     reductions: dict[str, dict[str, Any]] = {}
     if cfg.projection_centres:
         models, reductions = _reduce(models, prep, feats, cfg.projection_centres)
-    graph = build_projection_graph(prep, models).SerializeToString()
-
     spec = cfg.descriptor_spec()
+    with_fit = "fit" in spec.blocks
+    if with_fit and cfg.fit_centres:
+        models, fit_reductions = _reduce(models, prep, feats, cfg.fit_centres, reconstruction=True)
+        for space, rep in fit_reductions.items():
+            reductions.setdefault(space, {})["fit"] = rep
+    graph = build_projection_graph(prep, models, fit_output=with_fit).SerializeToString()
+
     files = {
         PROJECTION_FILE: graph,
         PREPROCESS_FILE: json.dumps(prep.to_dict(), indent=1).encode("utf-8"),
@@ -449,8 +484,12 @@ def train(
     session = load_session(graph)
     rows, labels, groups = [], [], []
     for it in items:
-        lat = run_projection(session, feats[it.path]).astype(np.float64)
-        sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule)
+        if with_fit:
+            lat32, fit32 = run_projection_fit(session, feats[it.path])
+            lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
+        else:
+            lat, fit = run_projection(session, feats[it.path]).astype(np.float64), None
+        sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit)
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it.path)
             continue
@@ -486,8 +525,15 @@ def _reduce(
     prep: Preprocessor,
     feats: Mapping[Path, np.ndarray],
     max_centres: int,
+    *,
+    reconstruction: bool = False,
 ) -> tuple[dict[str, GPDM], dict[str, dict[str, Any]]]:
-    """Every space's projection on at most ``max_centres`` centres (fitted on all frames)."""
+    """Every space's projection (or GP mean) on at most ``max_centres`` centres.
+
+    Fitted on all classes' frames; ``reconstruction``: the GP mean's latent
+    centres (:func:`~motiond.trainer.centres.reduce_reconstruction`).
+    """
+    reduce = reduce_reconstruction if reconstruction else reduce_centres
     poses = (np.vstack(list(feats.values())) - prep.mean_) / prep.scale_
     # An even subsample bounds the least-squares cost; consecutive 40 Hz frames add little.
     step = max(1, -(-poses.shape[0] // _REDUCE_FIT_POSES))
@@ -495,7 +541,7 @@ def _reduce(
     out: dict[str, GPDM] = {}
     reports: dict[str, dict[str, Any]] = {}
     for space, model in models.items():
-        out[space], rep = reduce_centres(model, poses, min(max_centres, poses.shape[0]))
+        out[space], rep = reduce(model, poses, min(max_centres, poses.shape[0]))
         reports[space] = {
             "before": rep.centres_before,
             "after": rep.centres_after,
@@ -503,8 +549,9 @@ def _reduce(
             "max_error": round(rep.max_error, 6),
         }
         logger.info(
-            "%s: projection on %d of %d centres, rms error %.2g of the latent scale",
+            "%s: %s on %d of %d centres, rms error %.2g of its scale",
             space,
+            "GP mean" if reconstruction else "projection",
             rep.centres_after,
             rep.centres_before,
             rep.rms_error,

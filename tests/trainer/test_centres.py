@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from motiond.errors import ConfigError, NotFittedError
-from motiond.trainer.centres import pivoted_cholesky_order, reduce_centres
-from motiond.trainer.gpdm import GPDM
+from motiond.trainer.centres import pivoted_cholesky_order, reduce_centres, reduce_reconstruction
+from motiond.trainer.gpdm import GPDM, fit_costs
 from motiond.trainer.kernels import pose_kernel
 
 
@@ -122,3 +122,41 @@ def test_bad_arguments_say_what_was_expected(fitted: tuple[GPDM, np.ndarray]) ->
         reduce_centres(model, other[:20], 50)
     with pytest.raises(NotFittedError):
         reduce_centres(GPDM(), other, 10)
+
+
+def test_reduced_reconstruction_is_close_and_the_original_unchanged(
+    fitted: tuple[GPDM, np.ndarray],
+) -> None:
+    model, other = fitted
+    poses = np.vstack([model.bc_centres_ + model.mean_, other])
+    before = model.rec_weights_.copy()
+    costs = fit_costs(model, other)
+    assert model.rec_centres_ is model.X_
+    reduced, rep = reduce_reconstruction(model, poses, 20)
+    assert rep.centres_before == 120
+    assert rep.centres_after == 20
+    assert 0 < rep.rms_error <= rep.max_error
+    assert reduced.rec_centres_.shape == (20, model.X_.shape[1])
+    assert reduced.rec_weights_.shape == (20, 8)
+    # The kept centres are fitted latent points; the projection and X_ are untouched.
+    assert all(any(np.array_equal(c, x) for x in model.X_) for c in reduced.rec_centres_)
+    assert reduced.X_ is model.X_
+    assert reduced.bc_weights_ is model.bc_weights_
+    np.testing.assert_array_equal(model.rec_weights_, before)
+    np.testing.assert_array_equal(fit_costs(model, other), costs)
+    # fit_costs runs the reduced GP mean, close to the full one on the fitting poses.
+    np.testing.assert_array_equal(
+        fit_costs(reduced, other), reduced.reconstruction_cost(other, reduced.project(other))
+    )
+    rel = np.abs(fit_costs(reduced, other) - costs) / costs
+    assert np.median(rel) < 0.05, np.median(rel)
+    # Nested centre sets: more of them never fit worse.
+    errors = [reduce_reconstruction(model, poses, m)[1].rms_error for m in (4, 8, 16, 32)]
+    assert all(b <= a * (1 + 1e-6) + 1e-12 for a, b in itertools.pairwise(errors))
+    assert reduce_reconstruction(model, poses, 120)[0] is model
+    with pytest.raises(ConfigError, match="positive integer"):
+        reduce_reconstruction(model, poses, 0)
+    with pytest.raises(ConfigError, match="at least as many poses"):
+        reduce_reconstruction(model, poses[:10], 20)
+    with pytest.raises(NotFittedError):
+        reduce_reconstruction(GPDM(), poses, 10)

@@ -20,15 +20,25 @@ from motiond.errors import BundleError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.preprocess import Preprocessor
 from motiond.models.projection import (
+    FIT_OUTPUT_NAME,
     FORMAT_VERSION,
     INPUT_NAME,
     OUTPUT_NAME,
+    has_fit_output,
     load_session,
     run_projection,
+    run_projection_fit,
     session_metadata,
 )
-from motiond.trainer.gpdm import GPDM
-from motiond.trainer.onnx_export import build_projection_graph, project_reference, save_projection
+from motiond.models.recognition import FIT_FLOOR
+from motiond.trainer.centres import reduce_centres, reduce_reconstruction
+from motiond.trainer.gpdm import GPDM, fit_costs
+from motiond.trainer.onnx_export import (
+    build_projection_graph,
+    fit_reference,
+    project_reference,
+    save_projection,
+)
 
 TRAIN = {"walk": "16_15", "golf": "64_01", "run": "09_01"}
 HELD = ("16_16", "64_02")
@@ -167,3 +177,62 @@ def test_scaled_preprocessor_and_a_single_class(exported: Exported, tmp_path: Pa
     np.testing.assert_allclose(
         run_projection(session, spec.features(walk))[:, 0], models["walk"].X_, rtol=0, atol=TOL
     )
+
+
+def _fit_session(spec: Preprocessor, models: dict[str, GPDM]) -> ort.InferenceSession:
+    return load_session(build_projection_graph(spec, models, fit_output=True).SerializeToString())
+
+
+def _assert_fit_parity(got: np.ndarray, ref: np.ndarray) -> None:
+    # float32 sums of squared residuals: relative to the largest cost, and on the log
+    # scale the fit block takes. Measured: about 1e-6 and 3e-3 on these frames.
+    assert got.dtype == np.float32
+    assert np.abs(got - ref).max() < 1e-5 * ref.max()
+    assert np.abs(np.log(got + FIT_FLOOR) - np.log(ref + FIT_FLOOR)).max() < 1e-2
+
+
+def test_fit_output_matches_the_numpy_reconstruction_cost(exported: Exported) -> None:
+    assert [o.name for o in exported.session.get_outputs()] == [OUTPUT_NAME]
+    assert not has_fit_output(exported.session)
+    assert session_metadata(exported.session)["outputs"] == [OUTPUT_NAME]
+    with pytest.raises(SpecError, match="no fit output"):
+        run_projection_fit(exported.session, exported.held)
+    session = _fit_session(exported.spec, exported.models)
+    assert [o.name for o in session.get_outputs()] == [OUTPUT_NAME, FIT_OUTPUT_NAME]
+    assert session_metadata(session)["outputs"] == [OUTPUT_NAME, FIT_OUTPUT_NAME]
+    lat, fit = run_projection_fit(session, exported.held)
+    assert fit.shape == (exported.held.shape[0], 3)
+    # The latents are the one-output graph's, the cost is fit_costs space by space.
+    np.testing.assert_array_equal(lat, run_projection(exported.session, exported.held))
+    z = (exported.held - exported.spec.mean_) / exported.spec.scale_
+    ref = np.stack([fit_costs(m, z) for m in exported.models.values()], axis=1)
+    np.testing.assert_array_equal(ref, fit_reference(exported.spec, exported.models, exported.held))
+    want = np.stack(
+        [m.reconstruction_cost(z, m.project(z)) for m in exported.models.values()], axis=1
+    )
+    np.testing.assert_array_equal(ref, want)
+    _assert_fit_parity(fit, ref)
+    # A class's own trial fits its own space better than the others' do.
+    own = run_projection_fit(session, exported.spec.features(exported.motions["golf"]))[1]
+    assert np.median(own[:, 1]) < np.median(own[:, [0, 2]])
+    assert run_projection_fit(session, exported.held[:0])[1].shape == (0, 3)
+
+
+def test_fit_output_with_reduced_projection_and_reconstruction(exported: Exported) -> None:
+    spec = exported.spec
+    poses = np.vstack([spec.transform(m) for m in exported.motions.values()])
+    reduced = {k: reduce_centres(m, poses, 40)[0] for k, m in exported.models.items()}
+    both = {k: reduce_reconstruction(m, poses, 12)[0] for k, m in reduced.items()}
+    sizes = [m.rec_centres_.shape[0] for m in both.values()]
+    assert sizes == [min(12, m.X_.shape[0]) for m in exported.models.values()]
+    for models in (reduced, both):
+        lat, fit = run_projection_fit(_fit_session(spec, models), exported.held)
+        np.testing.assert_allclose(
+            lat, project_reference(spec, models, exported.held), rtol=0, atol=TOL
+        )
+        _assert_fit_parity(fit, fit_reference(spec, models, exported.held))
+    # The reduced GP mean is near the full one, not equal to it.
+    full = fit_reference(spec, reduced, exported.held)
+    approx = fit_reference(spec, both, exported.held)
+    assert not np.array_equal(full, approx)
+    assert np.median(np.abs(np.log(approx) - np.log(full))) < 0.1

@@ -16,6 +16,7 @@ from motiond.models.motion import Motion
 from motiond.models.recogniser import load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
 from motiond.trainer.evaluate import evaluate
+from motiond.trainer.gpdm import fit_costs
 from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.train import TrainConfig, train, train_bundle
 
@@ -275,3 +276,67 @@ def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
     assert model.manifest["matching"]["normalization"] == "max"
     assert model.matcher.prototypes_.shape[1] == 4
     assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100
+
+
+def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
+    items, plain = quick
+    cfg = replace(QUICK, descriptor_blocks=("invariants", "centroid", "fit"), fit_centres=12)
+    trained = train(items[:-1], cfg)
+    model = trained.model
+    assert model.spec.blocks == ("invariants", "centroid", "fit")
+    assert trained.manifest["features"]["blocks"] == ["invariants", "centroid", "fit"]
+    # (a tuple in memory, a JSON list once written)
+    assert list(trained.manifest["training"]["config"]["descriptor_blocks"]) == [
+        "invariants",
+        "centroid",
+        "fit",
+    ]
+    assert model.matcher.prototypes_.shape[1] == 8 * len(model.spaces)
+    assert all(r["fit"]["after"] == 12 for r in trained.manifest["training"]["centres"].values())
+    # The bundle without the block keeps its one-output graph.
+    assert not plain.model.uses_fit
+    assert len(plain.model.session.get_outputs()) == 1
+    # The graph's fit output is fit_costs of the bundle's (reduced) GPDMs.
+    feats = model.preprocessor.features(load_motion(items[-1].path))
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    lat, fit = model.project_with_fit(feats)
+    np.testing.assert_array_equal(lat, model.project(feats))
+    for i, space in enumerate(model.spaces):
+        ref = fit_costs(trained.class_models[space], z)
+        np.testing.assert_allclose(fit[:, i], ref, rtol=1e-3, atol=1e-5 * ref.max())
+    # Streaming through the daemon's Pipeline (the accumulator's extras) gives the
+    # prototypes back: a training trial's windows sit at distance 0 from its class.
+    first = items[0]
+    preds = evaluate(model, [first]).predictions[str(first.path)]
+    assert preds
+    assert max(p.distance for p in preds) < 1e-2
+    # ... as the batch window sums do.
+    lat, fit = model.project_with_fit(model.preprocessor.features(load_motion(first.path)))
+    sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"], extras=fit)
+    d = model.matcher.class_distances(window_descriptors(model.spec, sums))
+    np.testing.assert_allclose(d[:, model.matcher.classes_.index(first.label)], 0.0, atol=1e-2)
+    # Saved and loaded, it classifies as in memory.
+    from motiond.models.bundle import write_bundle
+
+    write_bundle(tmp_path / "b", trained.files, trained.manifest)
+    loaded = load_recogniser(tmp_path / "b")
+    assert loaded.uses_fit
+    got = evaluate(loaded, items[-1:]).predictions[str(items[-1].path)]
+    want = evaluate(model, items[-1:]).predictions[str(items[-1].path)]
+    assert [p.distance for p in got] == [p.distance for p in want]
+
+
+def test_fit_block_needs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
+    _, trained = quick
+    from motiond.models.bundle import write_bundle
+
+    manifest = json.loads(json.dumps(trained.manifest))
+    manifest["features"]["blocks"] = ["invariants", "centroid", "fit"]
+    write_bundle(tmp_path / "b", trained.files, manifest)
+    with pytest.raises(BundleError, match="no fit output"):
+        load_recogniser(tmp_path / "b")
+    for bad in (("cost",), ("fit", "fit"), "fit"):
+        with pytest.raises(ConfigError, match="descriptor_blocks"):
+            TrainConfig(descriptor_blocks=bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="fit_centres"):
+        TrainConfig(fit_centres=-1)
