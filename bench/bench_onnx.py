@@ -91,7 +91,7 @@ def main() -> None:
     ap.add_argument("--centres", type=int, default=400, help="M per class")
     ap.add_argument("--fit", action="store_true", help="time the graph with the fit output")
     ap.add_argument("--projection-centres", type=int, default=200, help="with --fit")
-    ap.add_argument("--fit-centres", type=int, default=32, help="with --fit")
+    ap.add_argument("--fit-centres", type=int, nargs="+", default=[8, 16, 32], help="with --fit")
     args = ap.parse_args()
 
     spec = Preprocessor(target_rate=40.0).fit(load_motion(data_root() / "cmu/16/16_15.amc"))
@@ -128,50 +128,57 @@ def fit_bench(
     models: dict[str, GPDM],
     rng: np.random.Generator,
     projection_centres: int,
-    fit_centres: int,
+    fit_centres: list[int],
 ) -> None:
     """Graph time per frame without and with the fit output, side by side."""
     f = len(spec.feature_names_)
     poses = np.vstack([m.bc_centres_ + m.mean_ for m in models.values()])
     models = {k: reduce_centres(m, poses, projection_centres)[0] for k, m in models.items()}
-    reduced, errors = {}, []
-    for k, m in models.items():
-        reduced[k], rep = reduce_reconstruction(m, poses, fit_centres)
-        errors.append(rep.rms_error)
-    graphs = {
-        "latents": build_projection_graph(spec, models),
-        "+fit, all N": build_projection_graph(spec, models, fit_output=True),
-        f"+fit, {fit_centres}": build_projection_graph(spec, reduced, fit_output=True),
-    }
-    sessions = {k: load_session(g.SerializeToString()) for k, g in graphs.items()}
+    variants: dict[str, dict[str, GPDM]] = {"all N": models}
+    rms: dict[str, float] = {"all N": 0.0}
+    for m_r in fit_centres:
+        reduced = {k: reduce_reconstruction(m, poses, m_r) for k, m in models.items()}
+        variants[str(m_r)] = {k: r[0] for k, r in reduced.items()}
+        rms[str(m_r)] = max(r[1].rms_error for r in reduced.values())
+    sessions = {"latents": load_session(build_projection_graph(spec, models).SerializeToString())}
+    for tag, ms in variants.items():
+        graph = build_projection_graph(spec, ms, fit_output=True)
+        sessions[f"+fit {tag}"] = load_session(graph.SerializeToString())
     frames = spec.mean_ + rng.normal(0, 10, (400, f))
     centres = [m.rec_centres_.shape[0] for m in models.values()]
     print(
         f"C={len(models)} classes, projection on {projection_centres} centres, GP mean on "
-        f"N={min(centres)}-{max(centres)} or {fit_centres} latent centres, F={f}, Q=3; "
-        f"reduced GP mean rms error {max(errors):.3g} of its scale (worst class)"
+        f"N={min(centres)}-{max(centres)} latent centres or fewer, F={f}, Q=3"
     )
-    for tag, ms in (("all N", models), (str(fit_centres), reduced)):
+    ref_all = fit_reference(spec, models, frames)
+    print(
+        f"{'GP mean centres':>15} {'rms error':>9} {'onnx rel err':>12} {'onnx |dlog|':>11} "
+        f"{'|dlog| vs all N: median':>23} {'max':>8}"
+    )
+    for tag, ms in variants.items():
         ref = fit_reference(spec, ms, frames)
-        out = run_projection_fit(sessions[f"+fit, {tag}"], frames)[1]
+        out = run_projection_fit(sessions[f"+fit {tag}"], frames)[1]
         rel = float((np.abs(out - ref) / ref).max())
         log = float(np.abs(np.log(out + 1e-6) - np.log(ref + 1e-6)).max())
-        print(f"fit parity ({tag}): max relative {rel:.2e}, max |log difference| {log:.2e}")
-    ref_all = fit_reference(spec, models, frames)
-    ref_red = fit_reference(spec, reduced, frames)
-    dlog = np.abs(np.log(ref_red + 1e-6) - np.log(ref_all + 1e-6))
-    print(
-        f"reduced against all N (numpy): |log cost difference| median {np.median(dlog):.2e}, "
-        f"max {dlog.max():.2e}"
-    )
-    print(f"{'batch':>6} " + " ".join(f"{k + ' us/frame':>22}" for k in sessions))
+        dlog = np.abs(np.log(ref + 1e-6) - np.log(ref_all + 1e-6))
+        print(
+            f"{tag:>15} {rms[tag]:>9.3g} {rel:>12.2e} {log:>11.2e} "
+            f"{np.median(dlog):>23.2e} {dlog.max():>8.2e}"
+        )
+    print(f"{'batch':>6} " + " ".join(f"{k:>12}" for k in sessions) + "   (us/frame)")
     for n in (1, 40, 400):
         x32 = np.ascontiguousarray(frames[:n], dtype=np.float32)
-        times = [
-            per_frame_us(lambda s=s, x32=x32: s.run(None, {"features": x32}), n)
-            for s in sessions.values()
+        # Interleaved rounds, the median of each: load on a shared machine hits all alike.
+        rounds = [
+            [
+                per_frame_us(lambda s=s, x32=x32: s.run(None, {"features": x32}), n, 0.2)
+                for s in sessions.values()
+            ]
+            for _ in range(5)
         ]
-        print(f"{n:>6} " + " ".join(f"{t:>22.2f}" for t in times))
+        times = np.median(np.array(rounds), axis=0)
+        ratios = " ".join(f"{t / times[0]:.2f}" for t in times[1:])
+        print(f"{n:>6} " + " ".join(f"{t:>12.2f}" for t in times) + f"   x latents: {ratios}")
 
 
 if __name__ == "__main__":

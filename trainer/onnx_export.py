@@ -41,6 +41,32 @@ Graph layout (all float32; M_c centres in space c):
 * output ``latents`` ``(N, L, Q)``: ``latents[:, c]`` is space
   ``class_order[c]``.
 
+Optional second output, only with ``build_projection_graph(...,
+fit_output=True)`` (earlier bundles' one-output graphs stay as they are):
+
+* per space c its GPDM's GP mean ``f_c(x) = mean_c + beta2_c exp(-beta1_c / 2
+  |x - r_j|^2) V_c`` over its latent centres ``r_j`` (``rec_centres_``:
+  ``X_``, or fewer after
+  :func:`~motiond.trainer.centres.reduce_reconstruction`), evaluated at
+  the frame's own latent point: the ``(N, L, Q)`` latents transposed to
+  ``(L, N, Q)``, ``[x, |x|^2]``, one batched MatMul ``(L, Q + 1, M)`` for
+  every space's exponent plus its bias, clipped at 0, Exp, and one batched
+  MatMul ``(L, M, D)`` to the reconstructions. Spaces are padded to the
+  most centres M with centres of weight 0; one more, constant centre
+  (exponent 0) carries ``mean_c``. ``sqrt(1/2) w_c`` (the GPDM's channel
+  scales) is folded into these weights;
+* the residual ``sqrt(1/2) w_c z - sqrt(1/2) w_c f_c(x*_c)`` ``(L, N, D)``
+  (z broadcast over the spaces), ReduceSumSquare over D, transposed:
+* output ``fit`` ``(N, L)``: ``fit[:, c] = 1/2 sum_d w_cd^2 (z_d -
+  f_cd(x*_c))^2``, :meth:`GPDM.reconstruction_cost
+  <motiond.trainer.gpdm.GPDM.reconstruction_cost>` of the frame at its
+  projection (:func:`~motiond.trainer.gpdm.fit_costs`), space order as for
+  ``latents``.
+
+All spaces in one batched pass, not a chain of nodes per space: with a few
+dozen centres per space the per-node overhead of L chains cost more than
+their arithmetic (figures: docs/performance.md).
+
 One output rather than one per space: the daemon then reads one contiguous
 array per batch and indexes spaces by position, and their order lives in
 the metadata beside it (under the key ``class_order``, a name the bundle
@@ -51,7 +77,9 @@ format keeps).
 (JSON list of the L space names: the class labels, or ``["shared"]``),
 ``motiond.feature_names`` (JSON list of the F names), ``motiond.latent_dims``
 (Q), ``motiond.centres`` (JSON list of M_c per space), ``motiond.input``
-(what the input is).
+(what the input is), ``motiond.outputs`` (JSON list of the output names:
+``["latents"]`` or ``["latents", "fit"]``; graphs without the key have only
+``latents``).
 """
 
 from __future__ import annotations
@@ -274,15 +302,17 @@ def _fit_nodes(models: list[GPDM], f: int) -> tuple[list[TensorProto], list[onnx
     one chain of nodes per space: with a few dozen latent centres per space
     the per-node work is small and L chains would cost more in node
     overhead than in arithmetic. Spaces with fewer than the most centres M
-    are padded with centres of weight 0.
+    are padded with centres of weight 0, and each space has one more,
+    constant, centre (exponent 0, kernel 1) whose weights are the GP
+    mean's ``mean_``: the bias rides in the MatMul, one pass fewer over
+    the ``(L, N, D)`` reconstructions.
     """
     half = np.sqrt(0.5)  # folded into both sides of the residual: sum r^2 is then the cost
     n_sp, q = len(models), models[0].rec_centres_.shape[1]
-    m_max = max(m.rec_centres_.shape[0] for m in models)
+    m_max = max(m.rec_centres_.shape[0] for m in models) + 1  # + the constant centre
     ew = np.zeros((n_sp, q + 1, m_max))
     eb = np.zeros((n_sp, 1, m_max))
     rw = np.zeros((n_sp, m_max, f))
-    rb = np.zeros((n_sp, 1, f))
     sw = np.zeros((n_sp, 1, f))
     for i, m in enumerate(models):
         beta1, beta2 = float(m.beta_[0]), float(m.beta_[1])
@@ -294,13 +324,12 @@ def _fit_nodes(models: list[GPDM], f: int) -> tuple[list[TensorProto], list[onnx
         eb[i, 0, :k] = -0.5 * beta1 * np.einsum("ij,ij->i", r, r)
         # sqrt(1/2) w (mean + beta2 k' V): the weighted GP mean.
         rw[i, :k] = half * beta2 * m.rec_weights_ * m.w_
-        rb[i, 0] = half * m.mean_ * m.w_
+        rw[i, -1] = half * m.mean_ * m.w_  # the constant centre (exponent 0: kernel 1)
         sw[i, 0] = half * m.w_
     inits = [
         _f32("rec_exponent_weights", ew),
         _f32("rec_exponent_bias", eb),
         _f32("rec_weights", rw),
-        _f32("rec_bias", rb),
         _f32("fit_scale", sw),
         _i64("latent_axes", [2]),
     ]
@@ -327,9 +356,8 @@ def _fit_nodes(models: list[GPDM], f: int) -> tuple[list[TensorProto], list[onnx
             "Min", ["rec_exponent_raw", "zero"], ["rec_exponent_clipped"], name="rec_clip"
         ),
         helper.make_node("Exp", ["rec_exponent_clipped"], ["rec_kernel"], name="rec_kernel"),
-        helper.make_node("MatMul", ["rec_kernel", "rec_weights"], ["rec_mm"], name="reconstruct"),
         helper.make_node(
-            "Add", ["rec_mm", "rec_bias"], ["reconstructions"], name="reconstruct_bias"
+            "MatMul", ["rec_kernel", "rec_weights"], ["reconstructions"], name="reconstruct"
         ),
         helper.make_node("Mul", ["z", "fit_scale"], ["fit_target"], name="fit_target"),
         helper.make_node(
