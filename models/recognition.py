@@ -20,9 +20,10 @@ described by, per latent space:
     ``log(mean_t e(t) + 1e-6)`` over the window's W frames, ``e(t)`` the
     per-frame fit cost (the projection graph's ``fit`` output,
     :func:`~motiond.trainer.gpdm.fit_costs`). The floor is added, not a
-    clip, so the value stays smooth; 1e-6 lies far below the costs a GPDM
-    gives even its own training poses (0.1 and up on the CMU classes) and
-    near the float32 rounding of a frame's cost.
+    clip, so the value stays smooth; 1e-6 lies below the costs a GPDM gives
+    even its own training poses (6e-5 and up, medians 5e-4 to 1e-2, on
+    CMU walk, golf and run; held-out frames 0.3 and up), where the float32
+    graph still resolves them.
 
 Everything is computed from *window sums*: per space the 10 moment sums of
 the window's segments about the origin (layout

@@ -131,7 +131,8 @@ def plot_bundle(model: Any, bundle_dir: str | Path, out_dir: str | Path) -> list
             ax.plot(x[:, 0], x[:, 1], x[:, 2], color="0.7", lw=0.6, label=f"{space} training")
         block = protos[:, i * per_space : (i + 1) * per_space]
         if "centroid" in spec.blocks:
-            cen = block[:, per_space - q :]
+            at = 4 if "invariants" in spec.blocks else 0  # blocks in BLOCKS order
+            cen = block[:, at : at + q]
             for c, label in enumerate(matcher.classes_):
                 pts = cen[matcher.proto_class_ == c]
                 ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=4, color=cmap(c % 10), label=label)

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.protocol import FrameBlock
 from motiond.errors import BundleError, ConfigError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
@@ -310,6 +312,22 @@ def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Pat
     preds = evaluate(model, [first]).predictions[str(first.path)]
     assert preds
     assert max(p.distance for p in preds) < 1e-2
+    # A trial not trained on, whole in one batch projected in chunks of 7 frames: the
+    # windows evaluate's frame-by-frame run gives (distances away from 0, where the
+    # float32 matching's rounding would dominate).
+    held = items[-1]
+    want = evaluate(model, [held]).predictions[str(held.path)]
+    motion = load_motion(held.path)
+    frames = np.ascontiguousarray(motion.frames, dtype=np.float32)
+    pipe = Pipeline(model, PipelineSettings(batch_max_frames=7))
+    block = FrameBlock("t", 0, 0.0, frames, tuple(motion.channels), float(motion.frame_rate))
+    got, _, stats = pipe.process([block])
+    assert max(stats.inference_frames) <= 7 < sum(stats.inference_frames)
+    got += pipe.flush("t")[0]
+    assert len(want) > 3
+    assert min(p.distance for p in want) > 0.1
+    assert [(p.frames, p.raw_label) for p in got] == [(p.frames, p.raw_label) for p in want]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-4)
     # ... as the batch window sums do.
     lat, fit = model.project_with_fit(model.preprocessor.features(load_motion(first.path)))
     sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"], extras=fit)
@@ -321,9 +339,8 @@ def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Pat
     write_bundle(tmp_path / "b", trained.files, trained.manifest)
     loaded = load_recogniser(tmp_path / "b")
     assert loaded.uses_fit
-    got = evaluate(loaded, items[-1:]).predictions[str(items[-1].path)]
-    want = evaluate(model, items[-1:]).predictions[str(items[-1].path)]
-    assert [p.distance for p in got] == [p.distance for p in want]
+    again = evaluate(loaded, [held]).predictions[str(held.path)]
+    assert [p.distance for p in again] == [p.distance for p in want]
 
 
 def test_fit_block_needs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
