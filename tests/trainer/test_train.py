@@ -10,12 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motiond.daemon.pipeline import Pipeline, PipelineSettings
+from motiond.daemon.protocol import FrameBlock
 from motiond.errors import BundleError, ConfigError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
 from motiond.models.recogniser import load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
 from motiond.trainer.evaluate import evaluate
+from motiond.trainer.gpdm import fit_costs
 from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.train import TrainConfig, train, train_bundle
 
@@ -177,9 +180,9 @@ def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
 
 
 def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: tuple) -> None:
-    items, _ = quick
-    trained = train(items[:-1], replace(QUICK, crossfit_folds=0))
+    items, trained = quick  # cross-fitting is off by default
     assert trained.held_out == {}
+    assert trained.manifest["training"]["crossfit"]["fits"] == {}
     # Every window of a training trial is a prototype: distance 0 to its own class.
     # (float32 matching: a distance of 0 reads as sqrt of the rounding, below 0.01)
     d = _own_class_distances(trained, items[0], held_out=False)
@@ -187,8 +190,9 @@ def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: 
 
 
 def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick: tuple) -> None:
-    items, trained = quick
-    assert trained.manifest["training"]["crossfit"]["fits"]  # the default cross-fits
+    items, _ = quick
+    trained = train(items[:-1], replace(QUICK, crossfit_folds=4))
+    assert trained.manifest["training"]["crossfit"]["fits"] == {"golf": 4, "sit": 3}
     for item in items[:-1]:
         spaces = trained.held_out[item.path]
         assert item.label in spaces  # its own class's space at least
@@ -356,3 +360,82 @@ def test_the_label_rule_is_recorded_in_the_manifest_and_checked(tiny_bundle: Pat
     broken = replace(model, manifest={**model.manifest, "label_rule": {"rule": "vote"}})
     with pytest.raises(BundleError, match="label_rule: label rule must be one of"):
         broken.label_rule  # noqa: B018
+
+
+def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
+    items, plain = quick
+    cfg = replace(QUICK, descriptor_blocks=("invariants", "centroid", "fit"), fit_centres=12)
+    trained = train(items[:-1], cfg)
+    model = trained.model
+    assert model.spec.blocks == ("invariants", "centroid", "fit")
+    assert trained.manifest["features"]["blocks"] == ["invariants", "centroid", "fit"]
+    # (a tuple in memory, a JSON list once written)
+    assert list(trained.manifest["training"]["config"]["descriptor_blocks"]) == [
+        "invariants",
+        "centroid",
+        "fit",
+    ]
+    assert model.matcher.prototypes_.shape[1] == 8 * len(model.spaces)
+    assert all(r["fit"]["after"] == 12 for r in trained.manifest["training"]["centres"].values())
+    # The bundle without the block keeps its one-output graph.
+    assert not plain.model.uses_fit
+    assert len(plain.model.session.get_outputs()) == 1
+    # The graph's fit output is fit_costs of the bundle's (reduced) GPDMs.
+    feats = model.preprocessor.features(load_motion(items[-1].path))
+    z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
+    lat, fit = model.project_with_fit(feats)
+    np.testing.assert_array_equal(lat, model.project(feats))
+    for i, space in enumerate(model.spaces):
+        ref = fit_costs(trained.class_models[space], z)
+        np.testing.assert_allclose(fit[:, i], ref, rtol=1e-3, atol=1e-5 * ref.max())
+    # Streaming through the daemon's Pipeline (the accumulator's extras) gives the
+    # prototypes back: a training trial's windows sit at distance 0 from its class.
+    first = items[0]
+    preds = evaluate(model, [first]).predictions[str(first.path)]
+    assert preds
+    assert max(p.distance for p in preds) < 1e-2
+    # A trial not trained on, whole in one batch projected in chunks of 7 frames: the
+    # windows evaluate's frame-by-frame run gives (distances away from 0, where the
+    # float32 matching's rounding would dominate).
+    held = items[-1]
+    want = evaluate(model, [held]).predictions[str(held.path)]
+    motion = load_motion(held.path)
+    frames = np.ascontiguousarray(motion.frames, dtype=np.float32)
+    pipe = Pipeline(model, PipelineSettings(batch_max_frames=7))
+    block = FrameBlock("t", 0, 0.0, frames, tuple(motion.channels), float(motion.frame_rate))
+    got, _, stats = pipe.process([block])
+    assert max(stats.inference_frames) <= 7 < sum(stats.inference_frames)
+    got += pipe.flush("t")[0]
+    assert len(want) > 3
+    assert min(p.distance for p in want) > 0.1
+    assert [(p.frames, p.raw_label) for p in got] == [(p.frames, p.raw_label) for p in want]
+    np.testing.assert_allclose([p.distance for p in got], [p.distance for p in want], rtol=1e-4)
+    # ... as the batch window sums do.
+    lat, fit = model.project_with_fit(model.preprocessor.features(load_motion(first.path)))
+    sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"], extras=fit)
+    d = model.matcher.class_distances(window_descriptors(model.spec, sums))
+    np.testing.assert_allclose(d[:, model.matcher.classes_.index(first.label)], 0.0, atol=1e-2)
+    # Saved and loaded, it classifies as in memory.
+    from motiond.models.bundle import write_bundle
+
+    write_bundle(tmp_path / "b", trained.files, trained.manifest)
+    loaded = load_recogniser(tmp_path / "b")
+    assert loaded.uses_fit
+    again = evaluate(loaded, [held]).predictions[str(held.path)]
+    assert [p.distance for p in again] == [p.distance for p in want]
+
+
+def test_fit_block_needs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
+    _, trained = quick
+    from motiond.models.bundle import write_bundle
+
+    manifest = json.loads(json.dumps(trained.manifest))
+    manifest["features"]["blocks"] = ["invariants", "centroid", "fit"]
+    write_bundle(tmp_path / "b", trained.files, manifest)
+    with pytest.raises(BundleError, match="no fit output"):
+        load_recogniser(tmp_path / "b")
+    for bad in (("cost",), ("fit", "fit"), "fit"):
+        with pytest.raises(ConfigError, match="descriptor_blocks"):
+            TrainConfig(descriptor_blocks=bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="fit_centres"):
+        TrainConfig(fit_centres=-1)
