@@ -148,8 +148,8 @@ class TrainConfig:
         the paper's 50 DOFs).
     crossfit_folds : int
         Most held-out fits per class for cross-fitted prototypes
-        (:mod:`motiond.trainer.crossfit`; 0, the default: prototypes from the
-        full class models).
+        (:mod:`motiond.trainer.crossfit`; 0: prototypes from the full class
+        models).
     crossfit_rounds : int
         Optimisation rounds of each held-out fit, warm-started from the full
         class model (0: its hyperparameters and latent layout, the
@@ -182,7 +182,7 @@ class TrainConfig:
     seed: int = 0
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
-    crossfit_folds: int = 0
+    crossfit_folds: int = 4
     crossfit_rounds: int = 0
     n_jobs: int = 1
     name: str = ""

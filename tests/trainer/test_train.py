@@ -180,7 +180,8 @@ def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
 
 
 def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: tuple) -> None:
-    items, trained = quick  # cross-fitting is off by default
+    items, _ = quick
+    trained = train(items[:-1], replace(QUICK, crossfit_folds=0))
     assert trained.held_out == {}
     assert trained.manifest["training"]["crossfit"]["fits"] == {}
     # Every window of a training trial is a prototype: distance 0 to its own class.
@@ -190,8 +191,7 @@ def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: 
 
 
 def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick: tuple) -> None:
-    items, _ = quick
-    trained = train(items[:-1], replace(QUICK, crossfit_folds=4))
+    items, trained = quick  # cross-fitted by default
     assert trained.manifest["training"]["crossfit"]["fits"] == {"golf": 4, "sit": 3}
     for item in items[:-1]:
         spaces = trained.held_out[item.path]
@@ -364,7 +364,13 @@ def test_the_label_rule_is_recorded_in_the_manifest_and_checked(tiny_bundle: Pat
 
 def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
     items, plain = quick
-    cfg = replace(QUICK, descriptor_blocks=("invariants", "centroid", "fit"), fit_centres=12)
+    # Without cross-fitting, so that training windows are prototypes (distance 0).
+    cfg = replace(
+        QUICK,
+        descriptor_blocks=("invariants", "centroid", "fit"),
+        fit_centres=12,
+        crossfit_folds=0,
+    )
     trained = train(items[:-1], cfg)
     model = trained.model
     assert model.spec.blocks == ("invariants", "centroid", "fit")
