@@ -27,6 +27,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --no-rejection     # accuracy without 'unknown'
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
+    .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
 """
 
 from __future__ import annotations
@@ -119,6 +120,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--crossfit-rounds", type=int, default=None, help="rounds of each held-out fit"
     )
     parser.add_argument(
+        "--blocks",
+        default=None,
+        help="comma-separated descriptor block sets, each a variant sharing the class fits "
+        "(e.g. default,invariants+centroid+fit)",
+    )
+    parser.add_argument(
         "--centres",
         default=None,
         help="comma-separated projection_centres values, each a variant of every mode "
@@ -128,12 +135,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
     centres = [int(c) for c in args.centres.split(",")] if args.centres else [None]
     crossfits = [int(c) for c in args.crossfit_folds.split(",")] if args.crossfit_folds else [None]
-    # Variant name -> (mode, projection_centres, crossfit_folds): one column per variant.
+    blocks: list[str | None] = [None]
+    if args.blocks:
+        blocks = [None if b == "default" else b for b in args.blocks.split(",")]
+    # Variant name -> (mode, projection_centres, crossfit_folds, descriptor blocks): one
+    # column per variant.
     variants = {
-        m + ("" if c is None else f"/c{c}") + ("" if f is None else f"/cf{f}"): (m, c, f)
+        m
+        + ("" if c is None else f"/c{c}")
+        + ("" if f is None else f"/cf{f}")
+        + ("" if b is None else f"/{b}"): (m, c, f, b)
         for m in mode_names
         for c in centres
         for f in crossfits
+        for b in blocks
     }
     modes = list(variants)
 
@@ -177,7 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit = variants[mode]
+            base_mode, n_centres, n_crossfit, n_blocks = variants[mode]
+            if n_blocks is not None:
+                extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
                 extra["projection_centres"] = n_centres
             if n_crossfit is not None:
