@@ -276,9 +276,14 @@ def assert_same(got: list[dict[str, Any]], want: list[Prediction]) -> None:
     ]
     # The latents are float32 and onnxruntime blocks its Gemm by the batch's rows, so
     # another batching moves a latent by an ulp or two (1.2e-7); the window's moments
-    # (up to cubic in the latents) and their normalisation amplify that to ~2e-6.
+    # (up to cubic in the latents) and their normalisation amplify that to ~2e-6 of
+    # a typical distance, and to ~1e-5 absolute on a window whose log-invariants sit
+    # near their floor (seen: 1.4e-5 on a distance of 0.85 among distances up to 5):
+    # the noise is absolute, on the scale of the largest distances, as for margins.
     distances = [w.distance for w in want]
-    np.testing.assert_allclose([p["distance"] for p in got], distances, rtol=1e-5)
+    np.testing.assert_allclose(
+        [p["distance"] for p in got], distances, rtol=1e-5, atol=1e-5 * max(distances)
+    )
     # A margin is a difference of two distances, so it carries their absolute noise.
     np.testing.assert_allclose(
         [p["margin"] for p in got], [w.margin for w in want], atol=1e-5 * max(distances)
