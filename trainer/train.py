@@ -115,9 +115,9 @@ class TrainConfig:
     descriptor_blocks : tuple of str
         Descriptor blocks per space, among
         :data:`~motiond.models.recognition.BLOCKS` (empty, the default: the
-        mode's own, ``invariants`` and ``centroid`` in ``motiond`` mode,
-        ``invariants`` in ``paper`` mode). With ``fit`` the graph gets its
-        fit output.
+        mode's own, ``invariants``, ``centroid`` and ``fit`` in ``motiond``
+        mode, ``invariants`` in ``paper`` mode). With ``fit`` the graph gets
+        its fit output.
     fit_centres : int
         Most latent centres of each GP mean in the graph's fit output
         (:func:`~motiond.trainer.centres.reduce_reconstruction`; 0: all of
@@ -297,7 +297,7 @@ class TrainConfig:
         if self.mode == "paper":
             blocks = self.descriptor_blocks or ("invariants",)
             return DescriptorSpec(self.window_frames, self.hop_frames, blocks, "raw")
-        blocks = self.descriptor_blocks or ("invariants", "centroid")
+        blocks = self.descriptor_blocks or ("invariants", "centroid", "fit")
         return DescriptorSpec(self.window_frames, self.hop_frames, blocks, "log")
 
     @property

@@ -82,7 +82,8 @@ def test_streaming_equals_batch_descriptors(model: Recogniser, motions: dict[str
     preds = _feed(Pipeline(model, UNSMOOTHED), "s", _model_frames(model, motion))
     # The batch path: the whole file's features, projected at once, windows from prefix sums.
     feats = model.preprocessor.features(motion)
-    sums = window_sums(model.project(feats), model.spec.window, model.spec.hop)
+    fit = model.project_with_fit(feats)[1] if model.uses_fit else None
+    sums = window_sums(model.project(feats), model.spec.window, model.spec.hop, extras=fit)
     match = model.matcher.match(window_descriptors(model.spec, sums))
     assert len(preds) == len(match.labels) > 5
     assert [p.label for p in preds] == match.labels

@@ -164,16 +164,27 @@ def test_save_load_classify_equals_in_memory(quick: tuple, tmp_path: Path) -> No
     assert [p.distance for p in pa] == [p.distance for p in pb]
 
 
+def _latents_and_fit(model, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The graph's latents and, where the descriptors have the fit block, its fit costs."""
+    if model.uses_fit:
+        lat, fit = model.project_with_fit(feats)
+        return lat.astype(np.float64), fit.astype(np.float64)
+    return model.project(feats).astype(np.float64), None
+
+
 def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
     """Distances of a training trial's windows to its own class, latents as train made them."""
     model = trained.model
     prep = model.preprocessor
     feats = prep.features(load_motion(item.path))
-    lat = model.project(feats).astype(np.float64)
+    lat, fit = _latents_and_fit(model, feats)
     if held_out:
+        z = (feats - prep.mean_) / prep.scale_
         for space, gpdm in trained.held_out.get(item.path, {}).items():
-            lat[:, model.spaces.index(space)] = gpdm.project((feats - prep.mean_) / prep.scale_)
-    sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"])
+            lat[:, model.spaces.index(space)] = gpdm.project(z)
+            if fit is not None:
+                fit[:, model.spaces.index(space)] = fit_costs(gpdm, z)
+    sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"], extras=fit)
     desc = window_descriptors(model.spec, sums)
     assert desc.shape[1] == model.matcher.prototypes_.shape[1]
     return model.matcher.class_distances(desc)[:, model.matcher.classes_.index(item.label)]
@@ -318,10 +329,8 @@ def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> Non
     model, hop = trained.model, trained.manifest["prototype_hop_frames"]
 
     def descriptors(motion: Motion) -> np.ndarray:
-        feats = model.preprocessor.features(motion)
-        return window_descriptors(
-            model.spec, window_sums(model.project(feats), model.spec.window, hop)
-        )
+        lat, fit = _latents_and_fit(model, model.preprocessor.features(motion))
+        return window_descriptors(model.spec, window_sums(lat, model.spec.window, hop, extras=fit))
 
     # The prototypes are the windows of each span as a trial piece of its own.
     assert trained.manifest["training"]["prototypes"] == sum(
@@ -383,9 +392,11 @@ def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Pat
     ]
     assert model.matcher.prototypes_.shape[1] == 8 * len(model.spaces)
     assert all(r["fit"]["after"] == 12 for r in trained.manifest["training"]["centres"].values())
-    # The bundle without the block keeps its one-output graph.
-    assert not plain.model.uses_fit
-    assert len(plain.model.session.get_outputs()) == 1
+    # The default descriptors have the block; a bundle without it keeps a one-output graph.
+    assert plain.model.uses_fit
+    without = train(items[:-1], replace(QUICK, descriptor_blocks=("invariants", "centroid")))
+    assert not without.model.uses_fit
+    assert len(without.model.session.get_outputs()) == 1
     # The graph's fit output is fit_costs of the bundle's (reduced) GPDMs.
     feats = model.preprocessor.features(load_motion(items[-1].path))
     z = (feats - model.preprocessor.mean_) / model.preprocessor.scale_
@@ -432,7 +443,8 @@ def test_fit_block_bundle_runs_the_graphs_fit_output(quick: tuple, tmp_path: Pat
 
 
 def test_fit_block_needs_the_graphs_fit_output(quick: tuple, tmp_path: Path) -> None:
-    _, trained = quick
+    items, _ = quick
+    trained = train(items[:-1], replace(QUICK, descriptor_blocks=("invariants", "centroid")))
     from motiond.models.bundle import write_bundle
 
     manifest = json.loads(json.dumps(trained.manifest))
