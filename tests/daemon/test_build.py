@@ -26,7 +26,12 @@ def test_the_smoke_test_refuses_a_bundle_that_cannot_classify(
     def nan(self: Recogniser, features: Any) -> np.ndarray:
         return np.full((len(features), len(self.spaces), self.n_latent), np.nan)
 
+    def nan_with_fit(self: Recogniser, features: Any) -> tuple[np.ndarray, np.ndarray]:
+        return nan(self, features), np.zeros((len(features), len(self.spaces)))
+
+    # Bundles with the fit block project through project_with_fit.
     monkeypatch.setattr(Recogniser, "project", nan)
+    monkeypatch.setattr(Recogniser, "project_with_fit", nan_with_fit)
     with pytest.raises(BundleError, match="smoke test failed: SpecError: latents contain NaN"):
         smoke_test(model, settings)
     monkeypatch.undo()
