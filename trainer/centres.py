@@ -48,7 +48,7 @@ from numpy.typing import ArrayLike
 from motiond.errors import ConfigError, NotFittedError
 from motiond.trainer.gpdm import GPDM
 from motiond.trainer.kernels import pose_kernel, rbf
-from motiond.types import IntArray
+from motiond.types import FloatArray, IntArray
 
 __all__ = [
     "CentreReduction",
@@ -158,33 +158,15 @@ def reduce_centres(model: GPDM, poses: ArrayLike, max_centres: int) -> tuple[GPD
     n = centres.shape[0]
     if n <= max_centres:
         return model, CentreReduction(n, n, 0.0, 0.0)
-    y = np.asarray(poses, dtype=np.float64)
-    if y.ndim != 2 or y.shape[1] != centres.shape[1]:
-        raise ConfigError(
-            f"poses must be (P, {centres.shape[1]}) like the model's training poses, "
-            f"got shape {y.shape}"
-        )
-    if y.shape[0] < max_centres:
-        raise ConfigError(
-            f"{y.shape[0]} poses cannot fit the weights of {max_centres} centres; "
-            "pass at least as many poses as centres"
-        )
+    y = _fitting_poses(poses, model.mean_.shape[0], max_centres)
     gamma = model.bc_inverse_width_
     keep = pivoted_cholesky_order(pose_kernel(centres, None, gamma), max_centres)
     full = model.project(y)
     design = pose_kernel(y - model.mean_, centres[keep], gamma)
-    weights, *_ = np.linalg.lstsq(design, full, rcond=None)
-    diff = design @ weights - full
-    scale = float(full.std()) or 1.0
+    weights, report = _refit(design, full, n, np.ones(full.shape[1]))
     reduced = copy.copy(model)
     reduced.bc_centres_ = np.ascontiguousarray(centres[keep])
-    reduced.bc_weights_ = np.ascontiguousarray(weights)
-    report = CentreReduction(
-        n,
-        int(keep.size),
-        float(np.sqrt(np.mean(diff**2))) / scale,
-        float(np.abs(diff).max()) / scale,
-    )
+    reduced.bc_weights_ = weights
     return reduced, report
 
 
@@ -230,33 +212,64 @@ def reduce_reconstruction(
     n = centres.shape[0]
     if n <= max_centres:
         return model, CentreReduction(n, n, 0.0, 0.0)
+    y = _fitting_poses(poses, model.mean_.shape[0], max_centres)
+    beta = model.beta_
+    keep = pivoted_cholesky_order(rbf(centres, None, beta), max_centres)
+    x = model.project(y)
+    full = rbf(x, centres, beta) @ model.rec_weights_
+    design = rbf(x, centres[keep], beta)
+    weights, report = _refit(design, full, n, model.w_)
+    reduced = copy.copy(model)
+    reduced.rec_centres_ = np.ascontiguousarray(centres[keep])
+    reduced.rec_weights_ = weights
+    return reduced, report
+
+
+def _fitting_poses(poses: ArrayLike, width: int, max_centres: int) -> FloatArray:
+    """The (P, D) poses a reduction is fitted at, with P >= the centres kept."""
     y = np.asarray(poses, dtype=np.float64)
-    if y.ndim != 2 or y.shape[1] != model.mean_.shape[0]:
+    if y.ndim != 2 or y.shape[1] != width:
         raise ConfigError(
-            f"poses must be (P, {model.mean_.shape[0]}) like the model's training poses, "
-            f"got shape {y.shape}"
+            f"poses must be (P, {width}) like the model's training poses, got shape {y.shape}"
         )
     if y.shape[0] < max_centres:
         raise ConfigError(
             f"{y.shape[0]} poses cannot fit the weights of {max_centres} centres; "
             "pass at least as many poses as centres"
         )
-    beta = model.beta_
-    keep = pivoted_cholesky_order(rbf(centres, None, beta), max_centres)
-    x = model.project(y)
-    full = rbf(x, centres, beta) @ model.rec_weights_
-    design = rbf(x, centres[keep], beta)
-    # Column by column, so the cost's channel weights w_d would not change the solution.
+    return y
+
+
+def _refit(
+    design: FloatArray, full: FloatArray, before: int, channel_weights: FloatArray
+) -> tuple[FloatArray, CentreReduction]:
+    """Least-squares weights of the kept centres, and the report of their errors.
+
+    Parameters
+    ----------
+    design : (P, M) float array
+        The kept centres' kernel at the fitting points.
+    full : (P, K) float array
+        What the full map gives there.
+    before : int
+        Centres before the reduction.
+    channel_weights : (K,) float array
+        Scales of the K output columns in the reported errors (the solution is
+        column by column, so they do not change it).
+
+    Returns
+    -------
+    weights : (M, K) float array
+    report : CentreReduction
+        rms and largest error relative to the std of the scaled ``full``.
+    """
     weights, *_ = np.linalg.lstsq(design, full, rcond=None)
-    diff = (design @ weights - full) * model.w_
-    scale = float((full * model.w_).std()) or 1.0
-    reduced = copy.copy(model)
-    reduced.rec_centres_ = np.ascontiguousarray(centres[keep])
-    reduced.rec_weights_ = np.ascontiguousarray(weights)
+    diff = (design @ weights - full) * channel_weights
+    scale = float((full * channel_weights).std()) or 1.0
     report = CentreReduction(
-        n,
-        int(keep.size),
+        before,
+        int(design.shape[1]),
         float(np.sqrt(np.mean(diff**2))) / scale,
         float(np.abs(diff).max()) / scale,
     )
-    return reduced, report
+    return np.ascontiguousarray(weights), report
