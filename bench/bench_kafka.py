@@ -57,6 +57,7 @@ import zmq
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
+from bench_daemon import train_quick  # noqa: E402
 from kafka_broker import Broker, kafka_libs  # noqa: E402
 
 from motiond.daemon.protocol import encode_ingest  # noqa: E402
@@ -265,18 +266,6 @@ def takeover(bundle: str, bootstrap: str, signum: int, tag: str) -> float:
     finally:
         b.stop(signal.SIGKILL)
         a.stop()
-
-
-def train_quick(out: Path) -> Path:
-    from motiond.data import data_root
-    from motiond.trainer.labelled import find_labelled
-    from motiond.trainer.train import TrainConfig, train_bundle
-
-    cmu = data_root() / "cmu"
-    items = find_labelled(cmu, cmu / "INDEX.tsv")
-    print(f"training a quick bundle on {len(items)} CMU trials ...", file=sys.stderr)
-    train_bundle(out, items, TrainConfig(gpdm_rounds=5, max_frames=150, n_jobs=1))
-    return out
 
 
 def main() -> None:
