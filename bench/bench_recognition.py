@@ -27,6 +27,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --no-rejection     # accuracy without 'unknown'
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
+    .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-rounds 0,10
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
 """
 
@@ -117,7 +118,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sharing the class fits (0: off; default: the training default only)",
     )
     parser.add_argument(
-        "--crossfit-rounds", type=int, default=None, help="rounds of each held-out fit"
+        "--crossfit-rounds",
+        default=None,
+        help="comma-separated rounds of each held-out fit, each a variant sharing the class "
+        "fits (default: the training default only)",
     )
     parser.add_argument(
         "--blocks",
@@ -135,19 +139,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
     centres = [int(c) for c in args.centres.split(",")] if args.centres else [None]
     crossfits = [int(c) for c in args.crossfit_folds.split(",")] if args.crossfit_folds else [None]
+    cf_rounds = (
+        [int(r) for r in args.crossfit_rounds.split(",")] if args.crossfit_rounds else [None]
+    )
     blocks: list[str | None] = [None]
     if args.blocks:
         blocks = [None if b == "default" else b for b in args.blocks.split(",")]
-    # Variant name -> (mode, projection_centres, crossfit_folds, descriptor blocks): one
-    # column per variant.
+    # Variant name -> (mode, projection_centres, crossfit_folds, crossfit_rounds,
+    # descriptor blocks): one column per variant.
     variants = {
         m
         + ("" if c is None else f"/c{c}")
         + ("" if f is None else f"/cf{f}")
-        + ("" if b is None else f"/{b}"): (m, c, f, b)
+        + ("" if r is None else f"/cr{r}")
+        + ("" if b is None else f"/{b}"): (m, c, f, r, b)
         for m in mode_names
         for c in centres
         for f in crossfits
+        for r in cf_rounds
         for b in blocks
     }
     modes = list(variants)
@@ -192,15 +201,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit, n_blocks = variants[mode]
+            base_mode, n_centres, n_crossfit, n_cf_rounds, n_blocks = variants[mode]
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
                 extra["projection_centres"] = n_centres
             if n_crossfit is not None:
                 extra["crossfit_folds"] = n_crossfit
-            if args.crossfit_rounds is not None:
-                extra["crossfit_rounds"] = args.crossfit_rounds
+            if n_cf_rounds is not None:
+                extra["crossfit_rounds"] = n_cf_rounds
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,
