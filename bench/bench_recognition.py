@@ -28,6 +28,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-rounds 0,10
+    .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-init full,scratch
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
 """
 
@@ -124,6 +125,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "fits (default: the training default only)",
     )
     parser.add_argument(
+        "--crossfit-init",
+        default=None,
+        help="comma-separated starts of the held-out fits (full, scratch), each a variant "
+        "sharing the class fits (default: the training default only)",
+    )
+    parser.add_argument(
         "--blocks",
         default=None,
         help="comma-separated descriptor block sets, each a variant sharing the class fits "
@@ -142,21 +149,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     cf_rounds = (
         [int(r) for r in args.crossfit_rounds.split(",")] if args.crossfit_rounds else [None]
     )
+    cf_inits: list[str | None] = (
+        [i.strip() for i in args.crossfit_init.split(",")] if args.crossfit_init else [None]
+    )
     blocks: list[str | None] = [None]
     if args.blocks:
         blocks = [None if b == "default" else b for b in args.blocks.split(",")]
     # Variant name -> (mode, projection_centres, crossfit_folds, crossfit_rounds,
-    # descriptor blocks): one column per variant.
+    # crossfit_init, descriptor blocks): one column per variant.
     variants = {
         m
         + ("" if c is None else f"/c{c}")
         + ("" if f is None else f"/cf{f}")
         + ("" if r is None else f"/cr{r}")
-        + ("" if b is None else f"/{b}"): (m, c, f, r, b)
+        + ("" if i is None else f"/{i}")
+        + ("" if b is None else f"/{b}"): (m, c, f, r, i, b)
         for m in mode_names
         for c in centres
         for f in crossfits
         for r in cf_rounds
+        for i in cf_inits
         for b in blocks
     }
     modes = list(variants)
@@ -201,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit, n_cf_rounds, n_blocks = variants[mode]
+            base_mode, n_centres, n_crossfit, n_cf_rounds, n_cf_init, n_blocks = variants[mode]
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
@@ -210,6 +222,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 extra["crossfit_folds"] = n_crossfit
             if n_cf_rounds is not None:
                 extra["crossfit_rounds"] = n_cf_rounds
+            if n_cf_init is not None:
+                extra["crossfit_init"] = n_cf_init
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,

@@ -34,7 +34,11 @@ from pathlib import Path
 from motiond.errors import ConfigError
 from motiond.trainer.labelled import LabelledFile
 
-__all__ = ["HeldOut", "crossfit_plan"]
+__all__ = ["CROSSFIT_INITS", "HeldOut", "crossfit_plan"]
+
+#: Where a held-out fit starts (the ``crossfit_init`` setting): the full class
+#: model, or the usual initialisation of a class fit.
+CROSSFIT_INITS = ("full", "scratch")
 
 
 @dataclass(frozen=True)

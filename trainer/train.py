@@ -62,7 +62,7 @@ from motiond.models.recogniser import (
 from motiond.models.recognition import BLOCKS, DescriptorSpec, window_descriptors, window_sums
 from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.classfit import fit_class_models
-from motiond.trainer.crossfit import crossfit_plan
+from motiond.trainer.crossfit import CROSSFIT_INITS, crossfit_plan
 from motiond.trainer.gpdm import GPDM, fit_costs
 from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
@@ -154,6 +154,11 @@ class TrainConfig:
         Optimisation rounds of each held-out fit, warm-started from the full
         class model (0: its hyperparameters and latent layout, the
         back-constraint and reconstruction refitted without the held-out poses).
+        Used with ``crossfit_init = "full"`` only.
+    crossfit_init : str
+        Where each held-out fit starts: ``"full"`` (the full class model, then
+        ``crossfit_rounds`` rounds) or ``"scratch"`` (an ordinary class fit of
+        ``gpdm_rounds`` rounds on the remaining trials).
     n_jobs : int
         Parallel GPDM fits (local processes).
     name : str
@@ -184,6 +189,7 @@ class TrainConfig:
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
     crossfit_folds: int = 4
     crossfit_rounds: int = 0
+    crossfit_init: str = "full"
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -257,6 +263,10 @@ class TrainConfig:
             raise ConfigError(f"rejection_k must be a finite number >= 0, got {k!r}")
         if self.n_jobs == 0:
             raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
+        if self.crossfit_init not in CROSSFIT_INITS:
+            raise ConfigError(
+                f"crossfit_init must be one of {CROSSFIT_INITS}, got {self.crossfit_init!r}"
+            )
         if self.crossfit_folds == 1:
             raise ConfigError(
                 "crossfit_folds must be 0 (off) or >= 2: one fold would hold out every trial"
@@ -613,12 +623,15 @@ def _crossfit(
     summary: dict[str, Any] = {
         "folds": cfg.crossfit_folds,
         "rounds": cfg.crossfit_rounds,
+        "init": cfg.crossfit_init,
         "fits": {},
     }
     if cfg.mode != "motiond" or not cfg.crossfit_folds:
         return {}, summary
     plan = crossfit_plan(by_space, items, cfg.crossfit_folds)
-    params = {**gpdm_params, "n_rounds": cfg.crossfit_rounds}
+    scratch = cfg.crossfit_init == "scratch"
+    params = dict(gpdm_params) if scratch else {**gpdm_params, "n_rounds": cfg.crossfit_rounds}
+    rounds = ("scratch",) if scratch else cfg.crossfit_rounds
     fitted: dict[str, GPDM] = {}
     need: dict[str, list[np.ndarray]] = {}
     inits: dict[str, GPDM] = {}
@@ -626,7 +639,7 @@ def _crossfit(
     for h in plan:
         name = f"{h.space}#{h.fold}"
         # A held-out fit depends on its files and on the full model it starts from.
-        key = ("crossfit", keys[h.space], tuple(sorted(map(str, h.held))), cfg.crossfit_rounds)
+        key = ("crossfit", keys[h.space], tuple(sorted(map(str, h.held))), rounds)
         cache_keys[name] = key
         if model_cache is not None and key in model_cache:
             fitted[name] = _recentred(model_cache[key], prep)
@@ -637,7 +650,8 @@ def _crossfit(
             for it in by_space[h.space]
             if it.path not in held
         ]
-        inits[name] = models[h.space]
+        if not scratch:
+            inits[name] = models[h.space]
     if need:
         logger.info("fitting %d held-out class models for the prototypes", len(need))
         out = fit_class_models(
@@ -647,7 +661,7 @@ def _crossfit(
             gpdm_params=params,
             seed=cfg.seed,
             n_jobs=cfg.n_jobs,
-            inits=inits,
+            inits=inits or None,
         )
         for name in need:
             fitted[name] = out.models[name]

@@ -17,6 +17,8 @@ from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
 from motiond.models.recogniser import load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
+from motiond.trainer.classfit import fit_class_models
+from motiond.trainer.crossfit import crossfit_plan
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.gpdm import fit_costs
 from motiond.trainer.labelled import LabelledFile, find_labelled
@@ -43,6 +45,8 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
         TrainConfig(window_seconds=1.0, hop_seconds=2.0)
     with pytest.raises(ConfigError, match="n_jobs must not be 0"):
         TrainConfig(n_jobs=0)
+    with pytest.raises(ConfigError, match="crossfit_init must be one of"):
+        TrainConfig(crossfit_init="cold")
     for bad in (-1.0, float("nan"), "5"):
         with pytest.raises(ConfigError, match="rejection_k"):
             TrainConfig(rejection_k=bad)  # type: ignore[arg-type]
@@ -218,6 +222,28 @@ def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick:
         )
     # Through the full models the same windows are no longer prototypes.
     assert _own_class_distances(trained, items[0], held_out=False).max() > 0.1
+
+
+def test_scratch_held_out_fits_are_ordinary_fits_of_the_remaining_trials(quick: tuple) -> None:
+    items, warm = quick
+    golf = [it for it in items[:-1] if it.label == "golf"]
+    trained = train(items[:-1], replace(QUICK, crossfit_init="scratch"))
+    assert trained.manifest["training"]["crossfit"]["init"] == "scratch"
+    assert warm.manifest["training"]["crossfit"]["init"] == "full"
+    prep = trained.model.preprocessor
+    held = crossfit_plan({"golf": golf}, items[:-1], QUICK.crossfit_folds)[0].held
+    rest = [it for it in golf if it.path not in held]
+    want = fit_class_models(
+        {"golf": [(prep.features(load_motion(it.path)) - prep.mean_) / prep.scale_ for it in rest]},
+        prep,
+        max_frames=QUICK.max_frames,
+        gpdm_params={"n_rounds": QUICK.gpdm_rounds, "bc_width_scale": QUICK.bc_width_scale},
+        seed=QUICK.seed,
+    ).models["golf"]
+    got = trained.held_out[held[0]]["golf"]
+    np.testing.assert_allclose(got.X_, want.X_, rtol=1e-9, atol=1e-12)
+    # The warm-started fit of the same fold keeps the full model's latents instead.
+    assert not np.allclose(warm.held_out[held[0]]["golf"].X_, want.X_, atol=1e-3)
 
 
 def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
