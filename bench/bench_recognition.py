@@ -29,6 +29,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-rounds 0,10
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-init full,scratch
+    .venv/bin/python bench/bench_recognition.py --crossfit-init scratch --crossfit-align off,on
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
 """
 
@@ -131,6 +132,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sharing the class fits (default: the training default only)",
     )
     parser.add_argument(
+        "--crossfit-align",
+        default=None,
+        help="comma-separated off,on: held-out fits aligned to the full model "
+        "(crossfit_align), each a variant sharing the class fits",
+    )
+    parser.add_argument(
         "--blocks",
         default=None,
         help="comma-separated descriptor block sets, each a variant sharing the class fits "
@@ -152,23 +159,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     cf_inits: list[str | None] = (
         [i.strip() for i in args.crossfit_init.split(",")] if args.crossfit_init else [None]
     )
+    cf_aligns: list[bool | None] = (
+        [a.strip() == "on" for a in args.crossfit_align.split(",")]
+        if args.crossfit_align
+        else [None]
+    )
     blocks: list[str | None] = [None]
     if args.blocks:
         blocks = [None if b == "default" else b for b in args.blocks.split(",")]
     # Variant name -> (mode, projection_centres, crossfit_folds, crossfit_rounds,
-    # crossfit_init, descriptor blocks): one column per variant.
+    # crossfit_init, crossfit_align, descriptor blocks): one column per variant.
     variants = {
         m
         + ("" if c is None else f"/c{c}")
         + ("" if f is None else f"/cf{f}")
         + ("" if r is None else f"/cr{r}")
         + ("" if i is None else f"/{i}")
-        + ("" if b is None else f"/{b}"): (m, c, f, r, i, b)
+        + ("" if a is None else ("/aligned" if a else "/unaligned"))
+        + ("" if b is None else f"/{b}"): (m, c, f, r, i, a, b)
         for m in mode_names
         for c in centres
         for f in crossfits
         for r in cf_rounds
         for i in cf_inits
+        for a in cf_aligns
         for b in blocks
     }
     modes = list(variants)
@@ -213,7 +227,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit, n_cf_rounds, n_cf_init, n_blocks = variants[mode]
+            base_mode, n_centres, n_crossfit, n_cf_rounds, n_cf_init, n_align, n_blocks = variants[
+                mode
+            ]
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
@@ -224,6 +240,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 extra["crossfit_rounds"] = n_cf_rounds
             if n_cf_init is not None:
                 extra["crossfit_init"] = n_cf_init
+            if n_align is not None:
+                extra["crossfit_align"] = n_align
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,

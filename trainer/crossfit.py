@@ -31,10 +31,15 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from motiond.errors import ConfigError
-from motiond.trainer.labelled import LabelledFile
+import numpy as np
+from numpy.typing import ArrayLike
 
-__all__ = ["CROSSFIT_INITS", "HeldOut", "crossfit_plan"]
+from motiond.errors import ConfigError, SpecError
+from motiond.trainer.gpdm import GPDM
+from motiond.trainer.labelled import LabelledFile
+from motiond.types import FloatArray
+
+__all__ = ["CROSSFIT_INITS", "Alignment", "HeldOut", "HeldOutFit", "crossfit_plan", "procrustes"]
 
 #: Where a held-out fit starts (the ``crossfit_init`` setting): the full class
 #: model, or the usual initialisation of a class fit.
@@ -110,3 +115,96 @@ def crossfit_plan(
                 held = tuple(paths[j::k])
                 plan.append(HeldOut(space, j, held, held))
     return plan
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A similarity map of latent points, ``x -> scale * x @ rotation.T + shift``.
+
+    Attributes
+    ----------
+    scale : float
+    rotation : (Q, Q) float array
+        Orthogonal (a reflection is allowed: a GPDM's latent space is defined
+        up to any orthogonal map, and the curve moment invariants do not
+        change under one).
+    shift : (Q,) float array
+    rms : float
+        Root mean square distance of the aligned source points from the
+        target points they were fitted to, relative to the target's RMS
+        spread about its centroid (0: the two layouts agree up to the map).
+    """
+
+    scale: float
+    rotation: FloatArray
+    shift: FloatArray
+    rms: float = 0.0
+
+    def apply(self, x: ArrayLike) -> FloatArray:
+        """(N, Q) points mapped into the target's frame."""
+        out: FloatArray = self.scale * np.asarray(x, dtype=np.float64) @ self.rotation.T
+        out += self.shift
+        return out
+
+    @classmethod
+    def identity(cls, q: int) -> Alignment:
+        """The map that changes nothing, in Q dims."""
+        return cls(1.0, np.eye(q), np.zeros(q))
+
+
+def procrustes(source: ArrayLike, target: ArrayLike) -> Alignment:
+    """The similarity map that brings ``source`` closest to ``target`` in least squares.
+
+    Orthogonal Procrustes with scale and shift (the SVD of the centred
+    cross-covariance).
+
+    Parameters
+    ----------
+    source, target : (N, Q) float arrays
+        The same N poses' latent points in two spaces (N > Q).
+
+    Raises
+    ------
+    SpecError
+        Shapes that do not match, too few points, or a source with no spread.
+    """
+    a = np.asarray(source, dtype=np.float64)
+    b = np.asarray(target, dtype=np.float64)
+    if a.ndim != 2 or a.shape != b.shape or a.shape[0] <= a.shape[1]:
+        raise SpecError(
+            f"procrustes needs two (N, Q) arrays of one shape with N > Q, got {a.shape} "
+            f"and {b.shape}"
+        )
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    ac, bc = a - ma, b - mb
+    spread = float((ac * ac).sum())
+    if not spread > 0.0:
+        raise SpecError("procrustes: the source points do not spread; nothing to align")
+    u, sv, vt = np.linalg.svd(bc.T @ ac)
+    rotation = u @ vt
+    scale = float(sv.sum()) / spread
+    shift = mb - scale * rotation @ ma
+    resid = scale * ac @ rotation.T - bc
+    denom = float((bc * bc).sum())
+    rms = float(np.sqrt((resid * resid).sum() / denom)) if denom > 0 else 0.0
+    return Alignment(scale, rotation, shift, rms)
+
+
+@dataclass(frozen=True)
+class HeldOutFit:
+    """A held-out class model and the map of its latents into the full model's frame.
+
+    Attributes
+    ----------
+    model : GPDM
+        The class model fitted without the fold's trials.
+    alignment : Alignment
+        Applied to its projections (identity when the setting is off).
+    """
+
+    model: GPDM
+    alignment: Alignment
+
+    def project(self, poses: ArrayLike) -> FloatArray:
+        """(M, Q) latent points of (M, D) preprocessed poses, in the full model's frame."""
+        return self.alignment.apply(self.model.project(poses))

@@ -62,7 +62,13 @@ from motiond.models.recogniser import (
 from motiond.models.recognition import BLOCKS, DescriptorSpec, window_descriptors, window_sums
 from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.classfit import fit_class_models
-from motiond.trainer.crossfit import CROSSFIT_INITS, crossfit_plan
+from motiond.trainer.crossfit import (
+    CROSSFIT_INITS,
+    Alignment,
+    HeldOutFit,
+    crossfit_plan,
+    procrustes,
+)
 from motiond.trainer.gpdm import GPDM, fit_costs
 from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
@@ -85,6 +91,8 @@ PROJECTION_CENTRES = 200
 FIT_CENTRES = 32
 # Most poses the reduced projections are fitted on (an even subsample beyond).
 _REDUCE_FIT_POSES = 20_000
+# Most poses a held-out fit is aligned to the full model on (crossfit_align).
+_ALIGN_POSES = 2_000
 SHARED_SPACE = "shared"
 
 
@@ -155,6 +163,10 @@ class TrainConfig:
         class model (0: its hyperparameters and latent layout, the
         back-constraint and reconstruction refitted without the held-out poses).
         Used with ``crossfit_init = "full"`` only.
+    crossfit_align : bool
+        Map each held-out fit's latents into the full class model's frame
+        (:func:`~motiond.trainer.crossfit.procrustes` on the poses both were
+        fitted on) before its descriptors are taken.
     crossfit_init : str
         Where each held-out fit starts: ``"full"`` (the full class model, then
         ``crossfit_rounds`` rounds) or ``"scratch"`` (an ordinary class fit of
@@ -190,6 +202,7 @@ class TrainConfig:
     crossfit_folds: int = 4
     crossfit_rounds: int = 0
     crossfit_init: str = "full"
+    crossfit_align: bool = False
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -267,6 +280,8 @@ class TrainConfig:
             raise ConfigError(
                 f"crossfit_init must be one of {CROSSFIT_INITS}, got {self.crossfit_init!r}"
             )
+        if not isinstance(self.crossfit_align, bool):
+            raise ConfigError(f"crossfit_align must be true or false, got {self.crossfit_align!r}")
         if self.crossfit_folds == 1:
             raise ConfigError(
                 "crossfit_folds must be 0 (off) or >= 2: one fold would hold out every trial"
@@ -344,7 +359,7 @@ class TrainedBundle:
     model : Recogniser
         The in-memory model built from exactly these bytes.
     class_models : dict of space -> GPDM
-    held_out : dict of Path -> dict of space -> GPDM
+    held_out : dict of Path -> dict of space -> HeldOutFit
         Per training file, the held-out class models its prototypes came from
         in those spaces (:mod:`motiond.trainer.crossfit`; empty without
         cross-fitting); the other spaces used ``class_models``.
@@ -357,7 +372,7 @@ class TrainedBundle:
     model: Recogniser
     class_models: dict[str, GPDM] = field(repr=False)
     seconds: float = 0.0
-    held_out: dict[Path, dict[str, GPDM]] = field(default_factory=dict, repr=False)
+    held_out: dict[Path, dict[str, HeldOutFit]] = field(default_factory=dict, repr=False)
 
 
 def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM:
@@ -569,7 +584,7 @@ def train(
             z = (feats[it] - prep.mean_) / prep.scale_
             lat[:, space_index[space]] = held.project(z)
             if fit is not None:
-                fit[:, space_index[space]] = fit_costs(held, z)
+                fit[:, space_index[space]] = fit_costs(held.model, z)
         sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit)
         if sums.moments.shape[0] == 0:
             logger.warning("%s: shorter than one window; no prototypes from it", it)
@@ -613,7 +628,7 @@ def _crossfit(
     gpdm_params: Mapping[str, Any],
     keys: Mapping[str, tuple[Any, ...]],
     model_cache: dict[tuple[Any, ...], GPDM] | None,
-) -> tuple[dict[Path, dict[str, GPDM]], dict[str, Any]]:
+) -> tuple[dict[Path, dict[str, HeldOutFit]], dict[str, Any]]:
     """The held-out class models that describe each training trial (:mod:`.crossfit`).
 
     Returns, per training file, the spaces in which its descriptors come from
@@ -624,6 +639,7 @@ def _crossfit(
         "folds": cfg.crossfit_folds,
         "rounds": cfg.crossfit_rounds,
         "init": cfg.crossfit_init,
+        "align": cfg.crossfit_align,
         "fits": {},
     }
     if cfg.mode != "motiond" or not cfg.crossfit_folds:
@@ -667,11 +683,23 @@ def _crossfit(
             fitted[name] = out.models[name]
             if model_cache is not None:
                 model_cache[cache_keys[name]] = _recentred(out.models[name], prep, at_fit=True)
-    describes: dict[Path, dict[str, GPDM]] = {}
+    describes: dict[Path, dict[str, HeldOutFit]] = {}
     for h in plan:
         summary["fits"][h.space] = summary["fits"].get(h.space, 0) + 1
+        model = fitted[f"{h.space}#{h.fold}"]
+        q = model.X_.shape[1]
+        align = Alignment.identity(q)
+        if cfg.crossfit_align:
+            held = set(h.held)
+            rest = [feats[it] for it in by_space[h.space] if it.path not in held]
+            poses = (np.vstack(rest) - prep.mean_) / prep.scale_
+            # An even subsample: a 3-D similarity map needs few points, not every frame.
+            poses = poses[:: max(1, -(-poses.shape[0] // _ALIGN_POSES))]
+            align = procrustes(model.project(poses), models[h.space].project(poses))
+            summary.setdefault("align_rms", {}).setdefault(h.space, []).append(round(align.rms, 4))
+        fit = HeldOutFit(model, align)
         for path in h.describes:
-            describes.setdefault(path, {})[h.space] = fitted[f"{h.space}#{h.fold}"]
+            describes.setdefault(path, {})[h.space] = fit
     return describes, summary
 
 

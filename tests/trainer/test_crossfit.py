@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from motiond.errors import ConfigError
+from motiond.errors import ConfigError, SpecError
 from motiond.io.labels import Span
-from motiond.trainer.crossfit import crossfit_plan
+from motiond.trainer.crossfit import Alignment, crossfit_plan, procrustes
 from motiond.trainer.labelled import LabelledFile
 
 
@@ -73,3 +76,37 @@ def test_the_spans_of_one_file_are_one_trial() -> None:
     two = [*spans, LabelledFile(Path("G/g2.amc"), "golf", "G")]
     plan = crossfit_plan({"golf": two}, two, 4)
     assert [h.held for h in plan] == [(Path("G/g1.amc"),), (Path("G/g2.amc"),)]
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(0.1, 10.0),
+    reflect=st.booleans(),
+)
+def test_procrustes_recovers_a_similarity_map(seed: int, scale: float, reflect: bool) -> None:
+    rng = np.random.default_rng(seed)
+    source = rng.normal(size=(40, 3))
+    rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if reflect != (np.linalg.det(rotation) < 0):
+        rotation[:, 0] *= -1
+    shift = rng.normal(size=3) * 5
+    target = scale * source @ rotation.T + shift
+    align = procrustes(source, target)
+    np.testing.assert_allclose(align.apply(source), target, atol=1e-8 * max(scale, 1.0) * 10)
+    np.testing.assert_allclose(align.rotation @ align.rotation.T, np.eye(3), atol=1e-10)
+    assert align.scale == pytest.approx(scale, rel=1e-9)
+    assert align.rms < 1e-9
+    # Noise the map cannot explain shows in the residual.
+    noisy = procrustes(source, target + rng.normal(size=target.shape) * scale)
+    assert noisy.rms > 0.05
+
+
+def test_procrustes_refuses_what_it_cannot_align() -> None:
+    with pytest.raises(SpecError, match="N > Q"):
+        procrustes(np.zeros((3, 3)), np.zeros((3, 3)))
+    with pytest.raises(SpecError, match="one shape"):
+        procrustes(np.zeros((10, 3)), np.zeros((9, 3)))
+    with pytest.raises(SpecError, match="do not spread"):
+        procrustes(np.ones((10, 3)), np.zeros((10, 3)))
+    assert np.array_equal(Alignment.identity(3).apply(np.eye(3)), np.eye(3))

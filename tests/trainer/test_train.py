@@ -184,10 +184,10 @@ def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
     lat, fit = _latents_and_fit(model, feats)
     if held_out:
         z = (feats - prep.mean_) / prep.scale_
-        for space, gpdm in trained.held_out.get(item.path, {}).items():
-            lat[:, model.spaces.index(space)] = gpdm.project(z)
+        for space, held in trained.held_out.get(item.path, {}).items():
+            lat[:, model.spaces.index(space)] = held.project(z)
             if fit is not None:
-                fit[:, model.spaces.index(space)] = fit_costs(gpdm, z)
+                fit[:, model.spaces.index(space)] = fit_costs(held.model, z)
     sums = window_sums(lat, model.spec.window, trained.manifest["prototype_hop_frames"], extras=fit)
     desc = window_descriptors(model.spec, sums)
     assert desc.shape[1] == model.matcher.prototypes_.shape[1]
@@ -213,7 +213,7 @@ def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick:
         assert item.label in spaces  # its own class's space at least
         prep = trained.model.preprocessor
         z = (prep.features(load_motion(item.path)) - prep.mean_) / prep.scale_
-        for gpdm in spaces.values():
+        for gpdm in (held.model for held in spaces.values()):
             # No pose of the trial is a centre of the held-out fit.
             d2 = ((z[:, None, :] - (gpdm.bc_centres_ + gpdm.mean_)[None]) ** 2).sum(-1)
             assert d2.min() > 1e-6
@@ -224,26 +224,40 @@ def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick:
     assert _own_class_distances(trained, items[0], held_out=False).max() > 0.1
 
 
-def test_scratch_held_out_fits_are_ordinary_fits_of_the_remaining_trials(quick: tuple) -> None:
+def test_scratch_held_out_fits_are_ordinary_fits_aligned_to_the_full_model(quick: tuple) -> None:
     items, warm = quick
     golf = [it for it in items[:-1] if it.label == "golf"]
-    trained = train(items[:-1], replace(QUICK, crossfit_init="scratch"))
-    assert trained.manifest["training"]["crossfit"]["init"] == "scratch"
+    trained = train(items[:-1], replace(QUICK, crossfit_init="scratch", crossfit_align=True))
+    crossfit = trained.manifest["training"]["crossfit"]
+    assert (crossfit["init"], crossfit["align"]) == ("scratch", True)
     assert warm.manifest["training"]["crossfit"]["init"] == "full"
     prep = trained.model.preprocessor
     held = crossfit_plan({"golf": golf}, items[:-1], QUICK.crossfit_folds)[0].held
-    rest = [it for it in golf if it.path not in held]
+    rest = [
+        (prep.features(load_motion(it.path)) - prep.mean_) / prep.scale_
+        for it in golf
+        if it.path not in held
+    ]
     want = fit_class_models(
-        {"golf": [(prep.features(load_motion(it.path)) - prep.mean_) / prep.scale_ for it in rest]},
+        {"golf": rest},
         prep,
         max_frames=QUICK.max_frames,
         gpdm_params={"n_rounds": QUICK.gpdm_rounds, "bc_width_scale": QUICK.bc_width_scale},
         seed=QUICK.seed,
     ).models["golf"]
-    got = trained.held_out[held[0]]["golf"]
-    np.testing.assert_allclose(got.X_, want.X_, rtol=1e-9, atol=1e-12)
+    fit = trained.held_out[held[0]]["golf"]
+    np.testing.assert_allclose(fit.model.X_, want.X_, rtol=1e-9, atol=1e-12)
     # The warm-started fit of the same fold keeps the full model's latents instead.
-    assert not np.allclose(warm.held_out[held[0]]["golf"].X_, want.X_, atol=1e-3)
+    assert not np.allclose(warm.held_out[held[0]]["golf"].model.X_, want.X_, atol=1e-3)
+    # Aligned, the held-out fit's latents of the poses both models saw lie nearer the
+    # full model's than as fitted, and the manifest reports that residual.
+    poses = np.vstack(rest)
+    full = trained.class_models["golf"].project(poses)
+    err_raw = np.sqrt(((fit.model.project(poses) - full) ** 2).sum(1).mean())
+    err_aligned = np.sqrt(((fit.project(poses) - full) ** 2).sum(1).mean())
+    assert err_aligned < err_raw
+    assert len(crossfit["align_rms"]["golf"]) == crossfit["fits"]["golf"]
+    np.testing.assert_allclose(crossfit["align_rms"]["golf"][0], fit.alignment.rms, atol=1e-4)
 
 
 def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
