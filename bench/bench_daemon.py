@@ -41,9 +41,16 @@ scaling out only where the machine has a core per daemon beside the sender's.
 Usage::
 
     MOTIOND_DATA=../shared/data .venv/bin/python bench/bench_daemon.py [--model DIR] [--quick]
+    .venv/bin/python bench/bench_daemon.py --model A B --runs 2   # A, B, A, B
 
 Without ``--model`` a quick ten-class bundle is trained into a temporary
-directory first (a few seconds).
+directory first (a few seconds). With several bundles every row of the
+table is measured for each bundle in turn (A, B, A, B, ...: on a shared
+machine only figures measured side by side compare), the whole table
+``--runs`` times, and a last table puts each
+row's daemon max frames/s, real-time achieved frames/s and p99 of every run
+side by side, with the ratio of each bundle's median daemon max to the first
+bundle's.
 """
 
 from __future__ import annotations
@@ -510,9 +517,101 @@ def train_quick(out: Path) -> Path:
     return out
 
 
+def measure_row(
+    bundle: str,
+    done: dict[int, int],
+    args: argparse.Namespace,
+    sender: Sender,
+    n_streams: int,
+    k: int,
+) -> Row:
+    """One row of the table: ``n_streams`` streams of ``k``-frame messages against one bundle."""
+    n_paced = round(args.duration * RATE)
+    row = Row(n_streams, k)
+    total = args.max_frames * (3 if k > 1 else 1)
+    per_stream = max(k, total // n_streams // k * k)
+    row.ceiling = raw_ceiling(sender, n_streams, per_stream, k, validate=False)
+    row.validated = raw_ceiling(sender, n_streams, per_stream, k, validate=True)
+    daemons = [Daemon(bundle, i, args.daemons) for i in range(args.daemons)]
+    try:
+        rss0 = sum(d.rss_kb() for d in daemons)
+        row.offered = n_streams * RATE
+        row.achieved, row.p50, row.p99, row.lag99, row.predictions = paced(
+            daemons, sender, n_streams, n_paced, k, done
+        )
+        row.daemon_p99 = max(
+            bucket_quantile(d.metrics(), "motiond_end_to_end_latency_seconds", 0.99)
+            for d in daemons
+        )
+        row.kb_per_stream = (sum(d.rss_kb() for d in daemons) - rss0) / n_streams
+        row.daemon_max = daemon_max(daemons, sender, n_streams, per_stream, k)
+    finally:
+        for d in daemons:
+            d.stop()
+    print(
+        f"  {Path(bundle).name}: {n_streams} streams, K={k}: ceiling {row.ceiling:,.0f}, "
+        f"daemon {row.daemon_max:,.0f} frames/s, p99 {row.p99:.1f} ms",
+        file=sys.stderr,
+    )
+    return row
+
+
+def print_table(rows: list[Row]) -> None:
+    head = (
+        "| streams | K | raw ceiling frames/s | + validation frames/s | daemon max frames/s | "
+        "daemon / ceiling | real time: offered | "
+        "achieved frames/s | p50 ms | p99 ms | daemon p99 <= ms | sender lag p99 ms | "
+        "predictions | RSS KiB/stream |"
+    )
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for r in rows:
+        print(
+            f"| {r.streams} | {r.k} | {r.ceiling:,.0f} | {r.validated:,.0f} | "
+            f"{r.daemon_max:,.0f} | {r.daemon_max / r.ceiling:.2f} | {r.offered:,.0f} | "
+            f"{r.achieved:,.0f} | {r.p50:.2f} | {r.p99:.2f} | {r.daemon_p99 * 1e3:g} | "
+            f"{r.lag99:.1f} | {r.predictions:,} | {r.kb_per_stream:.1f} |"
+        )
+
+
+def print_comparison(names: list[str], runs: list[list[list[Row]]]) -> None:
+    """Per table row: each bundle's daemon max, real-time achieved frames/s and p99 of every
+    run, and the ratio of its median daemon max to the first bundle's (``runs[r][m]``: run r
+    of bundle m)."""
+    head = (
+        "| streams | K | bundle | daemon max frames/s (runs) | achieved frames/s (runs) | "
+        "p99 ms (runs) | max / first's |"
+    )
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for i, first in enumerate(runs[0][0]):
+        base = float(np.median([run[0][i].daemon_max for run in runs]))
+        for m, name in enumerate(names):
+            rows = [run[m][i] for run in runs]
+            med = float(np.median([r.daemon_max for r in rows]))
+            print(
+                f"| {first.streams} | {first.k} | {name} | "
+                + " / ".join(f"{r.daemon_max:,.0f}" for r in rows)
+                + " | "
+                + " / ".join(f"{r.achieved:,.0f}" for r in rows)
+                + " | "
+                + " / ".join(f"{r.p99:.1f}" for r in rows)
+                + f" | {med / base:.3f} |"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--model", help="bundle directory (default: train a quick one)")
+    parser.add_argument(
+        "--model",
+        nargs="+",
+        metavar="DIR",
+        help="bundle directory (default: train a quick one); several: compare them, each "
+        "row measured for each in turn, the table --runs times",
+    )
+    parser.add_argument(
+        "--runs", type=int, default=1, help="runs of the whole table per bundle, alternated (1)"
+    )
     parser.add_argument("--streams", type=int, nargs="+", default=[1, 100, 1000])
     parser.add_argument("--frames-per-message", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--duration", type=float, default=3.0, help="real-time run, seconds")
@@ -532,47 +631,32 @@ def main() -> None:
         args.streams = [s for s in args.streams if s <= 100]
         args.duration = min(args.duration, 2.0)
         args.max_frames //= 4
+    if args.runs < 1:
+        parser.error(f"--runs must be >= 1, got {args.runs}")
 
     from motiond.data import data_root
 
     trial = str(data_root() / "cmu" / f"{TRIAL}.amc")
     tmp = tempfile.TemporaryDirectory(prefix="motiond-bench-bundle-")
-    bundle = args.model or str(train_quick(Path(tmp.name) / "quick"))
-    n_paced = round(args.duration * RATE)
-    done = completion_counts(bundle, trial, n_paced)
+    bundles = args.model or [str(train_quick(Path(tmp.name) / "quick"))]
+    names = [Path(b).name for b in bundles]
+    if len(set(names)) < len(names):
+        names = bundles  # tell apart bundles whose folders share a name
 
+    n_paced = round(args.duration * RATE)
+    done = [completion_counts(b, trial, n_paced) for b in bundles]
     sender = Sender(trial)
-    rows = []
+    runs: list[list[list[Row]]] = []  # runs[r][m]: run r of bundle m, row by row
     try:
-        for k in args.frames_per_message:
-            for n_streams in args.streams:
-                row = Row(n_streams, k)
-                total = args.max_frames * (3 if k > 1 else 1)
-                per_stream = max(k, total // n_streams // k * k)
-                row.ceiling = raw_ceiling(sender, n_streams, per_stream, k, validate=False)
-                row.validated = raw_ceiling(sender, n_streams, per_stream, k, validate=True)
-                daemons = [Daemon(bundle, i, args.daemons) for i in range(args.daemons)]
-                try:
-                    rss0 = sum(d.rss_kb() for d in daemons)
-                    row.offered = n_streams * RATE
-                    row.achieved, row.p50, row.p99, row.lag99, row.predictions = paced(
-                        daemons, sender, n_streams, n_paced, k, done
-                    )
-                    row.daemon_p99 = max(
-                        bucket_quantile(d.metrics(), "motiond_end_to_end_latency_seconds", 0.99)
-                        for d in daemons
-                    )
-                    row.kb_per_stream = (sum(d.rss_kb() for d in daemons) - rss0) / n_streams
-                    row.daemon_max = daemon_max(daemons, sender, n_streams, per_stream, k)
-                finally:
-                    for d in daemons:
-                        d.stop()
-                rows.append(row)
-                print(
-                    f"  {n_streams} streams, K={k}: ceiling {row.ceiling:,.0f}, daemon "
-                    f"{row.daemon_max:,.0f} frames/s, p99 {row.p99:.1f} ms",
-                    file=sys.stderr,
-                )
+        for _ in range(args.runs):
+            run: list[list[Row]] = [[] for _ in bundles]
+            for k in args.frames_per_message:
+                for n_streams in args.streams:
+                    # Bundle after bundle within each row: the runs compared are minutes
+                    # apart at most, whatever else the machine does meanwhile.
+                    for m, b in enumerate(bundles):
+                        run[m].append(measure_row(b, done[m], args, sender, n_streams, k))
+            runs.append(run)
     finally:
         sender.close()
         tmp.cleanup()
@@ -580,7 +664,7 @@ def main() -> None:
     print(
         f"motiond serve, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"python {platform.python_version()}, pyzmq {zmq.__version__} (libzmq "
-        f"{zmq.zmq_version()}); model {Path(bundle).name}; trial {TRIAL} at 120 Hz, 62 channels"
+        f"{zmq.zmq_version()}); trial {TRIAL} at 120 Hz, 62 channels"
     )
     print(f"real-time runs: {args.duration:g} s; throughput runs: {args.max_frames:,} frames (K=1)")
     if args.daemons > 1:
@@ -588,22 +672,13 @@ def main() -> None:
             f"{args.daemons} daemons as shards: daemon columns are their sum (latency: all "
             "predictions; daemon p99: the largest of theirs); the ceilings are one process"
         )
-    print()
-    head = (
-        "| streams | K | raw ceiling frames/s | + validation frames/s | daemon max frames/s | "
-        "daemon / ceiling | real time: offered | "
-        "achieved frames/s | p50 ms | p99 ms | daemon p99 <= ms | sender lag p99 ms | "
-        "predictions | RSS KiB/stream |"
-    )
-    print(head)
-    print("|" + "---|" * (head.count("|") - 1))
-    for r in rows:
-        print(
-            f"| {r.streams} | {r.k} | {r.ceiling:,.0f} | {r.validated:,.0f} | "
-            f"{r.daemon_max:,.0f} | {r.daemon_max / r.ceiling:.2f} | {r.offered:,.0f} | "
-            f"{r.achieved:,.0f} | {r.p50:.2f} | {r.p99:.2f} | {r.daemon_p99 * 1e3:g} | "
-            f"{r.lag99:.1f} | {r.predictions:,} | {r.kb_per_stream:.1f} |"
-        )
+    for r, run in enumerate(runs):
+        for name, rows in zip(names, run, strict=True):
+            print(f"\nmodel {name}, run {r + 1} of {args.runs}\n")
+            print_table(rows)
+    if len(bundles) > 1:
+        print(f"\nside by side, runs alternated ({', '.join(names)}, ...)\n")
+        print_comparison(names, runs)
 
 
 if __name__ == "__main__":
