@@ -7,8 +7,11 @@ producers. For every batch the stages run as in
 
 - **preprocess**: ``MultiStreamPreprocessor.update`` (root features, unwrapping,
   resampling 120 -> 40 Hz) over the batch;
-- **project**: one onnxruntime call on the feature frames completed (1 thread);
-- **window**: ``WindowAccumulator.update`` (O(1) prefix sums per frame);
+- **project**: one onnxruntime call on the feature frames completed (1 thread;
+  with the ``fit`` descriptor block the same call also returns the graph's
+  ``fit`` output);
+- **window**: ``WindowAccumulator.update`` (O(1) prefix sums per frame, the
+  fit costs among them with the ``fit`` block);
 - **classify**: ``window_descriptors`` + ``PrototypeMatcher.match`` of the windows
   completed.
 
@@ -94,12 +97,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"model {model.name}: {len(model.spaces)} latent spaces, "
         f"{model.matcher.prototypes_.shape[0]} prototypes of {model.matcher.prototypes_.shape[1]} "
-        f"numbers; {s_count} streams x {n_frames} frames (1 frame per stream per batch)"
+        f"numbers (blocks {', '.join(model.spec.blocks)}); "
+        f"{s_count} streams x {n_frames} frames (1 frame per stream per batch)"
     )
 
     prep = MultiStreamPreprocessor(model.preprocessor, capacity=s_count, normalize=False)
     acc = WindowAccumulator(
-        model.spec.window, model.spec.hop, len(model.spaces), model.n_latent, capacity=s_count
+        model.spec.window,
+        model.spec.hop,
+        len(model.spaces),
+        model.n_latent,
+        n_extras=model.spec.n_extras,
+        capacity=s_count,
     )
     slots = np.arange(s_count)
     for s in slots:
@@ -114,9 +123,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         cost["preprocess"] += t1 - t0
         if out_slots.size == 0:
             continue
-        lat = model.project(feats)
+        if model.uses_fit:
+            lat, fit = model.project_with_fit(feats)
+        else:
+            lat, fit = model.project(feats), None
         t2 = time.perf_counter()
-        rows, sums = acc.update(out_slots, lat)
+        rows, sums = acc.update(out_slots, lat, fit)
         t3 = time.perf_counter()
         cost["project"] += t2 - t1
         cost["window"] += t3 - t2
