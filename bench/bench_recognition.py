@@ -28,6 +28,11 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --rounds 100 --folders cmu,cmu-more
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
+    .venv/bin/python bench/bench_recognition.py --modes motiond --augment none,mirror,mirror+speed
+
+Printed besides: the recall of each class and the window accuracy of each
+test subject, one column per variant (``--augment`` asks what changes for
+which person).
 """
 
 from __future__ import annotations
@@ -126,6 +131,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(e.g. default,invariants+centroid+fit)",
     )
     parser.add_argument(
+        "--augment",
+        default=None,
+        help="comma-separated augmentation sets of the prototypes, each a variant sharing "
+        "the class fits (none, mirror, speed, mirror+speed; default: the training default)",
+    )
+    parser.add_argument(
         "--centres",
         default=None,
         help="comma-separated projection_centres values, each a variant of every mode "
@@ -138,17 +149,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     blocks: list[str | None] = [None]
     if args.blocks:
         blocks = [None if b == "default" else b for b in args.blocks.split(",")]
-    # Variant name -> (mode, projection_centres, crossfit_folds, descriptor blocks): one
-    # column per variant.
+    augments: list[str | None] = [None]
+    if args.augment:
+        augments = [a.strip() for a in args.augment.split(",")]
+    # Variant name -> (mode, projection_centres, crossfit_folds, descriptor blocks,
+    # augmentation): one column per variant.
     variants = {
         m
         + ("" if c is None else f"/c{c}")
         + ("" if f is None else f"/cf{f}")
-        + ("" if b is None else f"/{b}"): (m, c, f, b)
+        + ("" if b is None else f"/{b}")
+        + ("" if a is None else f"/{a}"): (m, c, f, b, a)
         for m in mode_names
         for c in centres
         for f in crossfits
         for b in blocks
+        for a in augments
     }
     modes = list(variants)
 
@@ -179,6 +195,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
     margins: dict[str, list[tuple[bool, float, float, float]]] = {m: [] for m in modes}
     pooled = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
+    # Per test subject: windows right, windows (known classes only).
+    by_subject: dict[str, dict[str, list[int]]] = {m: {} for m in modes}
+    subject_of = {it.path: f"{it.group} {it.label}" for it in items.values()}
     # The same windows' own nearest class: no smoothing, no rejection.
     raw = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
     print(f"{'fold':<22} {'kind':<7} {'test':>4} " + " ".join(f"{m:>8}" for m in modes))
@@ -192,7 +211,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit, n_blocks = variants[mode]
+            base_mode, n_centres, n_crossfit, n_blocks, augment = variants[mode]
+            if augment is not None:
+                extra["augment"] = () if augment == "none" else tuple(augment.split("+"))
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
@@ -234,6 +255,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 fold_pool.y_true += [it.label] * len(labels)
                 fold_pool.y_pred += labels
                 fold_pool.files += [str(it.path)] * len(labels)
+                right = sum(lab == it.label for lab in labels)
+                by_subject[mode].setdefault(subject_of[it.path], [0, 0])
+                by_subject[mode][subject_of[it.path]][0] += right
+                by_subject[mode][subject_of[it.path]][1] += len(labels)
             pooled[mode]["all"].add(fold_pool)
             pooled[mode][fold.kind].add(fold_pool)
             raw[mode]["all"].add(raw_pool)
@@ -275,6 +300,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{mode:<8} rejection_k {k:.0f}: known windows rejected {k_rate:.3f}"
                 + (f", never-trained -> unknown {u_rate:.3f}" if excluded else "")
             )
+    print("\nrecall per class (pooled windows)")
+    print(f"{'class':<12} " + " ".join(f"{m:>16}" for m in modes))
+    reports = {
+        m: classification_report(pooled[m]["all"].y_true, pooled[m]["all"].y_pred, CLASSES)
+        for m in modes
+    }
+    for i, c in enumerate(CLASSES):
+        print(f"{c:<12} " + " ".join(f"{reports[m].recall[i]:>16.3f}" for m in modes))
+    print("\nwindow accuracy per test subject and class (windows right / windows)")
+    print(f"{'subject class':<16} " + " ".join(f"{m:>16}" for m in modes))
+    for key in sorted(set().union(*(by_subject[m] for m in modes))):
+        cells = []
+        for m in modes:
+            right, n = by_subject[m].get(key, (0, 0))
+            cells.append(f"{right / max(n, 1):.3f} ({right:>4}/{n:<4})")
+        print(f"{key:<16} " + " ".join(f"{c:>16}" for c in cells))
     for mode in modes:
         p = pooled[mode]["all"]
         print(f"\n{mode}: pooled over all folds")

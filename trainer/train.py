@@ -45,6 +45,7 @@ import numpy as np
 
 from motiond import __version__
 from motiond.errors import ConfigError, SpecError
+from motiond.models.augment import SPEED_RANGE, change_speed, mirror
 from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.decoding import RULES, rule_from_dict
 from motiond.models.matching import PrototypeMatcher
@@ -68,6 +69,7 @@ from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
 
 __all__ = [
+    "AUGMENTATIONS",
     "MODES",
     "TrainConfig",
     "TrainedBundle",
@@ -79,6 +81,8 @@ __all__ = [
 logger = logging.getLogger("motiond.trainer.train")
 
 MODES = ("motiond", "paper")
+#: The augmentations of ``TrainConfig.augment``, in the order they are applied.
+AUGMENTATIONS = ("mirror", "speed")
 #: Default of ``TrainConfig.projection_centres`` (docs/training.md says why).
 PROJECTION_CENTRES = 200
 #: Default of ``TrainConfig.fit_centres`` (docs/training.md says why).
@@ -154,6 +158,16 @@ class TrainConfig:
         Optimisation rounds of each held-out fit, warm-started from the full
         class model (0: its hyperparameters and latent layout, the
         back-constraint and reconstruction refitted without the held-out poses).
+    augment : tuple of str
+        Augmented copies of every training trial that add prototypes, among
+        :data:`AUGMENTATIONS` (:mod:`motiond.models.augment`): ``mirror``
+        (left and right exchanged), ``speed`` (each copy so far also played
+        at every ``augment_speeds`` factor). The GPDM fits, the
+        preprocessing and the graph stay those of the trials themselves.
+    augment_speeds : tuple of float
+        The speed factors of ``speed``.
+    mirror_axis : str
+        The lateral world axis ``mirror`` reflects (``x`` for CMU).
     n_jobs : int
         Parallel GPDM fits (local processes).
     name : str
@@ -184,6 +198,9 @@ class TrainConfig:
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
     crossfit_folds: int = 4
     crossfit_rounds: int = 0
+    augment: tuple[str, ...] = ()
+    augment_speeds: tuple[float, ...] = (0.8, 1.25)
+    mirror_axis: str = "x"
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -208,6 +225,7 @@ class TrainConfig:
         if len(set(blocks)) != len(blocks):
             raise ConfigError(f"descriptor_blocks names a block twice: {list(blocks)}")
         object.__setattr__(self, "descriptor_blocks", tuple(blocks))
+        self._check_augment()
         for name in (
             "rate",
             "window_seconds",
@@ -266,6 +284,38 @@ class TrainConfig:
                 f"hop_seconds={self.hop_seconds} is longer than window_seconds="
                 f"{self.window_seconds}: frames between windows would never be classified "
                 "(and serve would refuse the bundle); use a hop <= the window"
+            )
+
+    def _check_augment(self) -> None:
+        names = self.augment
+        if not isinstance(names, list | tuple) or any(a not in AUGMENTATIONS for a in names):
+            raise ConfigError(
+                f"augment must be a list of names among {list(AUGMENTATIONS)} "
+                f"(empty: no augmentation), got {names!r}"
+            )
+        if len(set(names)) != len(names):
+            raise ConfigError(f"augment names an augmentation twice: {list(names)}")
+        # Applied in AUGMENTATIONS order whatever the order given: one setting, one result.
+        object.__setattr__(self, "augment", tuple(a for a in AUGMENTATIONS if a in names))
+        speeds = self.augment_speeds
+        lo, hi = SPEED_RANGE
+        if (
+            not isinstance(speeds, list | tuple)
+            or not speeds
+            or any(
+                isinstance(f, bool) or not isinstance(f, int | float) or not lo <= f <= hi
+                for f in speeds
+            )
+        ):
+            raise ConfigError(
+                f"augment_speeds must be a non-empty list of speed factors in [{lo}, {hi}] "
+                f"(e.g. [0.8, 1.25]), got {speeds!r}"
+            )
+        object.__setattr__(self, "augment_speeds", tuple(float(f) for f in speeds))
+        if self.mirror_axis not in ("x", "y", "z"):
+            raise ConfigError(
+                f"mirror_axis must be the lateral world axis 'x', 'y' or 'z', "
+                f"got {self.mirror_axis!r}"
             )
 
     def label_rule_spec(self) -> dict[str, Any]:
@@ -549,24 +599,33 @@ def train(
     session = load_session(graph)
     rows, labels, groups = [], [], []
     space_index = {space: i for i, space in enumerate(models)}
+    n_augmented = 0
     for it in items:
-        if with_fit:
-            lat32, fit32 = run_projection_fit(session, feats[it])
-            lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
-        else:
-            lat, fit = run_projection(session, feats[it]).astype(np.float64), None
-        for space, held in held_out.get(it.path, {}).items():
-            z = (feats[it] - prep.mean_) / prep.scale_
-            lat[:, space_index[space]] = held.project(z)
-            if fit is not None:
-                fit[:, space_index[space]] = fit_costs(held, z)
-        sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit)
-        if sums.moments.shape[0] == 0:
-            logger.warning("%s: shorter than one window; no prototypes from it", it)
-            continue
-        rows.append(window_descriptors(spec, sums))
-        labels += [it.label] * sums.moments.shape[0]
-        groups += [str(it.path)] * sums.moments.shape[0]
+        # The trial, then its augmented copies: same label, same group (a copy is
+        # never the "other trial" its source's threshold is calibrated against).
+        for k, x in enumerate(_augmented_features(it, loaded[it], feats[it], prep, cfg)):
+            if with_fit:
+                lat32, fit32 = run_projection_fit(session, x)
+                lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
+            else:
+                lat, fit = run_projection(session, x).astype(np.float64), None
+            for space, held in held_out.get(it.path, {}).items():
+                z = (x - prep.mean_) / prep.scale_
+                lat[:, space_index[space]] = held.project(z)
+                if fit is not None:
+                    fit[:, space_index[space]] = fit_costs(held, z)
+            sums = window_sums(
+                lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit
+            )
+            n = sums.moments.shape[0]
+            if n == 0:
+                if k == 0:
+                    logger.warning("%s: shorter than one window; no prototypes from it", it)
+                continue
+            rows.append(window_descriptors(spec, sums))
+            labels += [it.label] * n
+            groups += [str(it.path)] * n
+            n_augmented += n if k else 0
     if not rows:
         raise ConfigError(f"no training file is as long as one window ({cfg.window_seconds} s)")
     missing = [c for c in classes if c not in set(labels)]
@@ -579,6 +638,10 @@ def train(
     manifest["classes"] = list(matcher.classes_)
     manifest["thresholds"] = dict(zip(matcher.classes_, matcher.thresholds_.tolist(), strict=True))
     manifest["training"]["prototypes"] = int(matcher.prototypes_.shape[0])
+    manifest["training"]["augment"] = {
+        "copies": _copy_names(cfg),
+        "prototypes": n_augmented,
+    }
     manifest["training"]["per_class"] = {
         c: {
             "files": sum(it.label == c for it in items),
@@ -591,6 +654,42 @@ def train(
     return TrainedBundle(
         files, manifest, model, models, time.perf_counter() - t_start, held_out=held_out
     )
+
+
+def _copy_names(cfg: TrainConfig) -> list[str]:
+    """The augmented copies of each trial, in the order :func:`_augmented_features` makes them."""
+    names = [""]
+    if "mirror" in cfg.augment:
+        names.append("mirror")
+    if "speed" in cfg.augment:
+        names += [
+            "+".join(p for p in (base, f"speed {f:g}") if p)
+            for base in list(names)
+            for f in cfg.augment_speeds
+        ]
+    return names[1:]
+
+
+def _augmented_features(
+    item: LabelledFile, motion: Motion, features: np.ndarray, prep: Preprocessor, cfg: TrainConfig
+) -> list[np.ndarray]:
+    """The (T_k, F) features of a trial (first, ``features`` itself) and of its augmented copies.
+
+    ``cfg.augment`` in :data:`AUGMENTATIONS` order: ``mirror`` adds the mirror
+    image, ``speed`` every copy so far at each of ``cfg.augment_speeds``
+    (names as :func:`_copy_names`).
+    """
+    copies = [motion]
+    try:
+        if "mirror" in cfg.augment:
+            copies.append(mirror(motion, lateral_axis=cfg.mirror_axis))
+        if "speed" in cfg.augment:
+            copies += [change_speed(m, f) for m in list(copies) for f in cfg.augment_speeds]
+    except SpecError as exc:
+        raise ConfigError(
+            f"{item}: cannot augment it ({exc}); set augment = [] or fix the setting"
+        ) from None
+    return [features] + [prep.features(m) for m in copies[1:]]
 
 
 def _crossfit(
