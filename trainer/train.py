@@ -166,6 +166,9 @@ class TrainConfig:
         preprocessing and the graph stay those of the trials themselves.
     augment_speeds : tuple of float
         The speed factors of ``speed``.
+    augment_fits : bool
+        Also fit the class GPDMs (and the held-out ones) on the augmented
+        copies, within the same ``max_frames`` budget per class.
     mirror_axis : str
         The lateral world axis ``mirror`` reflects (``x`` for CMU).
     n_jobs : int
@@ -200,6 +203,7 @@ class TrainConfig:
     crossfit_rounds: int = 0
     augment: tuple[str, ...] = ()
     augment_speeds: tuple[float, ...] = (0.8, 1.25)
+    augment_fits: bool = False
     mirror_axis: str = "x"
     n_jobs: int = 1
     name: str = ""
@@ -312,6 +316,8 @@ class TrainConfig:
                 f"(e.g. [0.8, 1.25]), got {speeds!r}"
             )
         object.__setattr__(self, "augment_speeds", tuple(float(f) for f in speeds))
+        if not isinstance(self.augment_fits, bool):
+            raise ConfigError(f"augment_fits must be true or false, got {self.augment_fits!r}")
         if self.mirror_axis not in ("x", "y", "z"):
             raise ConfigError(
                 f"mirror_axis must be the lateral world axis 'x', 'y' or 'z', "
@@ -487,6 +493,9 @@ def train(
         target_rate=cfg.rate, root_joint=cfg.root_joint, exclude_joints=cfg.exclude_joints
     ).fit(ordered)
     feats = {it: prep.features(loaded[it]) for it in items}
+    # The augmented copies' features: prototypes always, fits with augment_fits.
+    copies = {it: _augmented_features(it, loaded[it], prep, cfg) for it in items}
+    fit_copies = copies if cfg.augment_fits else {}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
         logger.warning(
@@ -509,6 +518,11 @@ def train(
         cfg.exclude_joints,
         *sorted(gpdm_params.items()),
         prep.scale_.tobytes(),  # the reuse below holds for one scale only
+        *(
+            ("augment", cfg.augment, cfg.augment_speeds, cfg.mirror_axis)
+            if cfg.augment_fits and cfg.augment
+            else ()
+        ),
     )
     for space, its in by_space.items():
         key = (space, tuple(sorted(str(it) for it in its)), settings_key)
@@ -516,7 +530,11 @@ def train(
         if model_cache is not None and key in model_cache:
             models[space] = _recentred(model_cache[key], prep)
         else:
-            need[space] = [(feats[it] - prep.mean_) / prep.scale_ for it in its]
+            need[space] = [
+                (f - prep.mean_) / prep.scale_
+                for it in its
+                for f in (feats[it], *fit_copies.get(it, ()))
+            ]
     fit_summary: dict[str, dict[str, Any]] = {}
     if need:
         fitted = fit_class_models(
@@ -540,7 +558,7 @@ def train(
                 model_cache[keys[space]] = _recentred(fitted.models[space], prep, at_fit=True)
     models = {space: models[space] for space in by_space}
     held_out, crossfit_summary = _crossfit(
-        by_space, items, models, prep, feats, cfg, gpdm_params, keys, model_cache
+        by_space, items, models, prep, feats, fit_copies, cfg, gpdm_params, keys, model_cache
     )
     reductions: dict[str, dict[str, Any]] = {}
     if cfg.projection_centres:
@@ -603,7 +621,7 @@ def train(
     for it in items:
         # The trial, then its augmented copies: same label, same group (a copy is
         # never the "other trial" its source's threshold is calibrated against).
-        for k, x in enumerate(_augmented_features(it, loaded[it], feats[it], prep, cfg)):
+        for k, x in enumerate((feats[it], *copies[it])):
             if with_fit:
                 lat32, fit32 = run_projection_fit(session, x)
                 lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
@@ -671,9 +689,9 @@ def _copy_names(cfg: TrainConfig) -> list[str]:
 
 
 def _augmented_features(
-    item: LabelledFile, motion: Motion, features: np.ndarray, prep: Preprocessor, cfg: TrainConfig
+    item: LabelledFile, motion: Motion, prep: Preprocessor, cfg: TrainConfig
 ) -> list[np.ndarray]:
-    """The (T_k, F) features of a trial (first, ``features`` itself) and of its augmented copies.
+    """The (T_k, F) features of the augmented copies of a trial (none without ``augment``).
 
     ``cfg.augment`` in :data:`AUGMENTATIONS` order: ``mirror`` adds the mirror
     image, ``speed`` every copy so far at each of ``cfg.augment_speeds``
@@ -689,7 +707,7 @@ def _augmented_features(
         raise ConfigError(
             f"{item}: cannot augment it ({exc}); set augment = [] or fix the setting"
         ) from None
-    return [features] + [prep.features(m) for m in copies[1:]]
+    return [prep.features(m) for m in copies[1:]]
 
 
 def _crossfit(
@@ -698,6 +716,7 @@ def _crossfit(
     models: Mapping[str, GPDM],
     prep: Preprocessor,
     feats: Mapping[LabelledFile, np.ndarray],
+    fit_copies: Mapping[LabelledFile, Sequence[np.ndarray]],
     cfg: TrainConfig,
     gpdm_params: Mapping[str, Any],
     keys: Mapping[str, tuple[Any, ...]],
@@ -732,9 +751,10 @@ def _crossfit(
             continue
         held = set(h.held)
         need[name] = [
-            (feats[it] - prep.mean_) / prep.scale_
+            (f - prep.mean_) / prep.scale_
             for it in by_space[h.space]
             if it.path not in held
+            for f in (feats[it], *fit_copies.get(it, ()))
         ]
         inits[name] = models[h.space]
     if need:

@@ -14,6 +14,7 @@ from motiond.daemon.pipeline import Pipeline, PipelineSettings
 from motiond.daemon.protocol import FrameBlock
 from motiond.errors import BundleError, ConfigError, SpecError
 from motiond.io.loader import load_motion
+from motiond.models.augment import change_speed, mirror
 from motiond.models.motion import Motion
 from motiond.models.recogniser import load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
@@ -172,11 +173,15 @@ def _latents_and_fit(model, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray |
     return model.project(feats).astype(np.float64), None
 
 
-def _own_class_distances(trained, item, *, held_out: bool) -> np.ndarray:
-    """Distances of a training trial's windows to its own class, latents as train made them."""
+def _own_class_distances(trained, item, *, held_out: bool, transform=None) -> np.ndarray:
+    """Distances of a training trial's windows to its own class, latents as train made them.
+
+    ``transform``: the trial's motion changed first (an augmented copy).
+    """
     model = trained.model
     prep = model.preprocessor
-    feats = prep.features(load_motion(item.path))
+    motion = load_motion(item.path)
+    feats = prep.features(motion if transform is None else transform(motion))
     lat, fit = _latents_and_fit(model, feats)
     if held_out:
         z = (feats - prep.mean_) / prep.scale_
@@ -218,6 +223,82 @@ def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick:
         )
     # Through the full models the same windows are no longer prototypes.
     assert _own_class_distances(trained, items[0], held_out=False).max() > 0.1
+
+
+def test_augmented_copies_add_prototypes_and_leave_the_fits(quick: tuple) -> None:
+    items, _ = quick
+    base = replace(QUICK, crossfit_folds=0)
+    cache: dict = {}
+    plain = train(items[:-1], base, model_cache=cache)
+    n_fits = len(cache)
+    cfg = replace(base, augment=("speed", "mirror"), augment_speeds=(0.8, 1.25))
+    assert cfg.augment == ("mirror", "speed")  # applied in one order, whatever the order given
+    aug = train(items[:-1], cfg, model_cache=cache)
+    assert len(cache) == n_fits  # the same class fits: prototypes only
+    for space in plain.class_models:
+        np.testing.assert_array_equal(aug.class_models[space].X_, plain.class_models[space].X_)
+    copies = aug.manifest["training"]["augment"]
+    assert copies["copies"] == [
+        "mirror",
+        "speed 0.8",
+        "speed 1.25",
+        "mirror+speed 0.8",
+        "mirror+speed 1.25",
+    ]
+    n_plain = plain.manifest["training"]["prototypes"]
+    assert aug.manifest["training"]["prototypes"] == n_plain + copies["prototypes"]
+    assert copies["prototypes"] > 4 * n_plain  # slower copies give more windows, faster fewer
+    assert aug.manifest["training"]["config"]["augment"] == ("mirror", "speed")
+    assert plain.manifest["training"]["augment"] == {"copies": [], "prototypes": 0}
+    # Each copy's windows are prototypes of the trial's class: distance 0 to it.
+    item = items[0]
+    for transform in (mirror, lambda m: change_speed(mirror(m), 1.25)):
+        d = _own_class_distances(aug, item, held_out=False, transform=transform)
+        np.testing.assert_allclose(d, 0.0, atol=1e-2)
+        assert _own_class_distances(plain, item, held_out=False, transform=transform).max() > 0.1
+
+
+def test_augment_fits_fits_the_class_models_on_the_copies_too(quick: tuple) -> None:
+    items, _ = quick
+    sit = [it for it in items if it.label == "sit"]
+    cfg = replace(
+        QUICK, crossfit_folds=2, augment=("mirror",), projection_centres=0, max_frames=240
+    )
+    plain = train(sit, cfg)
+    fitted = train(sit, replace(cfg, augment_fits=True))
+    a = plain.manifest["training"]["fits"]["sit"]["frames_available"]
+    b = fitted.manifest["training"]["fits"]["sit"]["frames_available"]
+    assert b == 2 * a
+    prep = fitted.model.preprocessor
+
+    def nearest(gpdm, motion: Motion) -> float:
+        """Squared distance from the motion's poses to the nearest centre of the fit."""
+        z = (prep.features(motion) - prep.mean_) / prep.scale_
+        return float(((z[:, None, :] - (gpdm.bc_centres_ + gpdm.mean_)[None]) ** 2).sum(-1).min())
+
+    # Some centres of the full fit are mirrored poses; none of the plain fit is.
+    motions = [load_motion(it.path) for it in sit]
+    assert min(nearest(fitted.class_models["sit"], mirror(m)) for m in motions) < 1e-8
+    assert min(nearest(plain.class_models["sit"], mirror(m)) for m in motions) > 1e-6
+    # The held-out fits take the copies of the trials they keep, never of those they hold out.
+    for item, motion in zip(sit, motions, strict=True):
+        assert nearest(fitted.held_out[item.path]["sit"], mirror(motion)) > 1e-6
+
+
+def test_augment_settings_are_checked() -> None:
+    with pytest.raises(ConfigError, match="augment must be a list of names among"):
+        TrainConfig(augment=("flip",))
+    with pytest.raises(ConfigError, match="twice"):
+        TrainConfig(augment=("mirror", "mirror"))
+    with pytest.raises(ConfigError, match="augment_speeds"):
+        TrainConfig(augment_speeds=(0.1,))
+    with pytest.raises(ConfigError, match="augment_speeds"):
+        TrainConfig(augment_speeds=())
+    with pytest.raises(ConfigError, match="mirror_axis"):
+        TrainConfig(mirror_axis="w")
+    with pytest.raises(ConfigError, match="augment_fits"):
+        TrainConfig(augment_fits="yes")  # type: ignore[arg-type]
+    assert TrainConfig(augment=["mirror"]).augment == ("mirror",)  # a TOML list
 
 
 def test_a_cached_class_model_projects_as_a_fresh_fit(quick: tuple) -> None:
