@@ -65,7 +65,7 @@ def symmetric(skeleton: Skeleton) -> Skeleton:
             ax, ay, az = right.axis
             bone = replace(bone, direction=direction, length=right.length, axis=(ax, -ay, -az))
         elif other == bone.name:
-            dx, dy, dz = bone.direction
+            _, dy, dz = bone.direction
             bone = replace(bone, direction=(0.0, dy, dz))
         out.append(bone)
     return replace(skeleton, bones=tuple(out))
@@ -175,7 +175,7 @@ def test_mirror_through_the_features_swaps_sides_and_flips_turns(
 
 def test_mirror_refuses_lopsided_channels_and_bad_axes() -> None:
     m = Motion(np.zeros((3, 2)), ("lfemur.rx", "rfemur.ry"), 120.0)
-    with pytest.raises(SpecError, match="rfemur.rx"):
+    with pytest.raises(SpecError, match=r"rfemur\.rx"):
         mirror(m)
     with pytest.raises(SpecError, match="up axis"):
         mirror(Motion(np.zeros((3, 1)), ("root.tx",), 120.0), lateral_axis="y")
@@ -222,4 +222,4 @@ def test_speed_changes_the_duration_of_a_real_walk(walk: tuple[Skeleton, Motion]
         out = change_speed(motion, factor)
         assert out.duration == pytest.approx(motion.duration / factor, abs=1 / motion.frame_rate)
         assert out.channels == motion.channels
-        assert isinstance(out.frames, np.ndarray) and np.isfinite(out.frames).all()
+        assert np.isfinite(out.frames).all()
