@@ -33,6 +33,8 @@ __all__ = ["NORMALIZATIONS", "UNKNOWN", "Match", "PrototypeMatcher"]
 UNKNOWN: Final = "unknown"
 #: Column normalisations of :class:`PrototypeMatcher`.
 NORMALIZATIONS: Final = ("zscore", "max")
+#: Prototypes per block of the threshold calibration's distances.
+_CALIBRATION_ROWS: Final = 1024
 
 
 @dataclass(frozen=True)
@@ -207,17 +209,23 @@ class PrototypeMatcher:
         calib = np.zeros((c, 2))
         for j in range(c):
             idx = np.flatnonzero(self.proto_class_ == j)
-            p = self.prototypes_[idx]
-            d = np.sqrt(np.maximum(_sq_dist(p, p), 0.0))
-            g = groups[idx]
-            same = g[:, None] == g[None, :]
-            if len(set(g.tolist())) < 2:
-                same = np.eye(len(idx), dtype=bool)
             if len(idx) < 2:
                 calib[j] = (0.0, 0.0)
                 continue
-            d[same] = np.inf
-            near = d.min(axis=1)
+            p = self.prototypes_[idx]
+            g = groups[idx]
+            one_group = len(set(g.tolist())) < 2
+            near = np.empty(len(idx))
+            # Blocks of rows: a class of P_c prototypes needs (block, P_c) distances
+            # at a time, not (P_c, P_c) (augmented training has tens of thousands).
+            for start in range(0, len(idx), _CALIBRATION_ROWS):
+                stop = min(start + _CALIBRATION_ROWS, len(idx))
+                d = np.sqrt(np.maximum(_sq_dist(p[start:stop], p), 0.0))
+                if one_group:
+                    d[np.arange(stop - start), np.arange(start, stop)] = np.inf
+                else:
+                    d[g[start:stop, None] == g[None, :]] = np.inf
+                near[start:stop] = d.min(axis=1)
             near = near[np.isfinite(near)]
             calib[j] = (near.mean(), near.std())
         return calib, calib[:, 0] + self.rejection_k * calib[:, 1]

@@ -115,3 +115,23 @@ def test_matcher_errors() -> None:
     m = PrototypeMatcher().fit(np.eye(3), ["a", "b", "a"])
     with pytest.raises(SpecError, match=r"\(n, 3\)"):
         m.class_distances(np.zeros((1, 2)))
+
+
+@pytest.mark.parametrize("n_groups", [1, 7])
+def test_calibration_in_blocks_equals_the_whole_distance_matrix(n_groups: int) -> None:
+    # More prototypes in a class than one calibration block holds.
+    rng = np.random.default_rng(3)
+    n = 2500
+    x = rng.normal(size=(n, 4))
+    labels = ["a"] * (n - 5) + ["b"] * 5
+    groups = [str(i % n_groups) for i in range(n)]
+    m = PrototypeMatcher("zscore", 2.0).fit(x, labels, groups)
+    z = (x - x.mean(axis=0)) / x.std(axis=0)
+    for c, rows in (("a", slice(0, n - 5)), ("b", slice(n - 5, n))):
+        p = z[rows]
+        g = np.array(groups[rows])
+        d = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1))
+        d[g[:, None] == g[None, :] if n_groups > 1 else np.eye(len(p), dtype=bool)] = np.inf
+        near = d.min(axis=1)
+        j = m.classes_.index(c)
+        np.testing.assert_allclose(m.calibration_[j], (near.mean(), near.std()), rtol=1e-9)
