@@ -134,7 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--augment",
         default=None,
         help="comma-separated augmentation sets of the prototypes, each a variant sharing "
-        "the class fits (none, mirror, speed, mirror+speed; default: the training default)",
+        "the class fits (none, mirror, speed, mirror+speed; default: the training default); "
+        "+fits also fits the class GPDMs on the copies (augment_fits)",
     )
     parser.add_argument(
         "--centres",
@@ -190,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     caches: dict[str, dict] = {m: {} for m in mode_names}
+    feature_cache: dict = {}  # the augmented copies' features, shared by every variant
     excluded = set(args.exclude_class)
     unseen = {m: [0, 0] for m in modes}  # windows of excluded classes, of which unknown
     # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
@@ -213,7 +215,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 extra["bc_width_scale"] = args.bc_width_scale
             base_mode, n_centres, n_crossfit, n_blocks, augment = variants[mode]
             if augment is not None:
-                extra["augment"] = () if augment == "none" else tuple(augment.split("+"))
+                names = [] if augment == "none" else augment.split("+")
+                # "fits": the copies also in the class fits (augment_fits; fits of its own).
+                extra["augment_fits"] = "fits" in names
+                extra["augment"] = tuple(n for n in names if n != "fits")
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
@@ -229,7 +234,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n_jobs=args.jobs,
                 **extra,
             )
-            trained = train(train_items, cfg, motions=motions, model_cache=caches[base_mode])
+            trained = train(
+                train_items,
+                cfg,
+                motions=motions,
+                model_cache=caches[base_mode],
+                feature_cache=feature_cache,
+            )
             settings = PipelineSettings(
                 max_streams=len(test_items) + 1, rejection=not args.no_rejection
             )

@@ -466,6 +466,7 @@ def train(
     *,
     motions: Mapping[Path, Motion] | None = None,
     model_cache: dict[tuple[Any, ...], GPDM] | None = None,
+    feature_cache: dict[tuple[Any, ...], np.ndarray] | None = None,
 ) -> TrainedBundle:
     """Fit everything a bundle holds.
 
@@ -483,6 +484,10 @@ def train(
         the features the Preprocessor centred (its scale is 1), so a GPDM
         fitted under another call's preprocessing mean is reused with its
         ``mean_`` moved by the difference of the two means.
+    feature_cache : dict, optional
+        Reuse of the augmented copies' features across calls
+        (cross-validation, variants): keyed by the trial, the copy and the
+        preprocessing layout.
     """
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
@@ -494,7 +499,7 @@ def train(
     ).fit(ordered)
     feats = {it: prep.features(loaded[it]) for it in items}
     # The augmented copies' features: prototypes always, fits with augment_fits.
-    copies = {it: _augmented_features(it, loaded[it], prep, cfg) for it in items}
+    copies = {it: _augmented_features(it, loaded[it], prep, cfg, feature_cache) for it in items}
     fit_copies = copies if cfg.augment_fits else {}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
@@ -689,25 +694,42 @@ def _copy_names(cfg: TrainConfig) -> list[str]:
 
 
 def _augmented_features(
-    item: LabelledFile, motion: Motion, prep: Preprocessor, cfg: TrainConfig
+    item: LabelledFile,
+    motion: Motion,
+    prep: Preprocessor,
+    cfg: TrainConfig,
+    cache: dict[tuple[Any, ...], np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """The (T_k, F) features of the augmented copies of a trial (none without ``augment``).
 
     ``cfg.augment`` in :data:`AUGMENTATIONS` order: ``mirror`` adds the mirror
     image, ``speed`` every copy so far at each of ``cfg.augment_speeds``
-    (names as :func:`_copy_names`).
+    (names as :func:`_copy_names`). ``cache``: features of copies made
+    before, keyed by the trial, the copy and the preprocessing layout (the
+    features before centring depend on nothing else).
     """
-    copies = [motion]
-    try:
-        if "mirror" in cfg.augment:
-            copies.append(mirror(motion, lateral_axis=cfg.mirror_axis))
-        if "speed" in cfg.augment:
-            copies += [change_speed(m, f) for m in list(copies) for f in cfg.augment_speeds]
-    except SpecError as exc:
-        raise ConfigError(
-            f"{item}: cannot augment it ({exc}); set augment = [] or fix the setting"
-        ) from None
-    return [prep.features(m) for m in copies[1:]]
+    layout = (prep.input_channels_, prep.root_order_, prep.up_axis_, prep.rate_)
+    out = []
+    for name in _copy_names(cfg):
+        key = ("augment", str(item), name, cfg.mirror_axis, *layout)
+        if cache is not None and key in cache:
+            out.append(cache[key])
+            continue
+        copy = motion
+        try:
+            for step in name.split("+"):
+                if step == "mirror":
+                    copy = mirror(copy, lateral_axis=cfg.mirror_axis)
+                else:  # "speed <factor>"
+                    copy = change_speed(copy, float(step.split()[1]))
+        except SpecError as exc:
+            raise ConfigError(
+                f"{item}: cannot augment it ({exc}); set augment = [] or fix the setting"
+            ) from None
+        out.append(prep.features(copy))
+        if cache is not None:
+            cache[key] = out[-1]
+    return out
 
 
 def _crossfit(
