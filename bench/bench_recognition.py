@@ -29,6 +29,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-folds 0,4   # ablation
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
     .venv/bin/python bench/bench_recognition.py --modes motiond --augment none,mirror,mirror+speed
+    .venv/bin/python bench/bench_recognition.py --folders cmu,cmu-more --split cmu:cmu-more
 
 Printed besides: the recall of each class and the window accuracy of each
 test subject, one column per variant (``--augment`` asks what changes for
@@ -51,7 +52,7 @@ from motiond.daemon.pipeline import PipelineSettings
 from motiond.data import data_root
 from motiond.io.labels import IndexRow, read_index
 from motiond.trainer.evaluate import evaluate
-from motiond.trainer.folds import subject_folds
+from motiond.trainer.folds import Fold, subject_folds
 from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.scores import classification_report, file_accuracy
 from motiond.trainer.train import TrainConfig, train
@@ -131,6 +132,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(e.g. default,invariants+centroid+fit)",
     )
     parser.add_argument(
+        "--split",
+        default=None,
+        metavar="TRAIN:TEST",
+        help="instead of the subject folds, one split: train on every trial of data folder "
+        "TRAIN, test on those of TEST (e.g. cmu:cmu-more, new people only)",
+    )
+    parser.add_argument(
         "--augment",
         default=None,
         help="comma-separated augmentation sets of the prototypes, each a variant sharing "
@@ -182,6 +190,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         for it in find_labelled(folder, index, classes=[c for c in CLASSES if c in present]):
             items[f"{name}/{it.path.relative_to(folder)}"] = it
     folds = subject_folds(rows, classes=CLASSES)
+    if args.split:
+        train_folder, test_folder = args.split.split(":")
+        keys = sorted(items)
+        folds = [
+            Fold(
+                f"{train_folder}->{test_folder}",
+                tuple(k for k in keys if k.startswith(f"{train_folder}/")),
+                tuple(k for k in keys if k.startswith(f"{test_folder}/")),
+            )
+        ]
     if args.folds:
         folds = folds[: args.folds]
     motions = {it.path: it.load() for it in items.values()}
