@@ -31,6 +31,12 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --crossfit-init full,scratch
     .venv/bin/python bench/bench_recognition.py --crossfit-init scratch --crossfit-align off,on
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
+    .venv/bin/python bench/bench_recognition.py --modes motiond --augment none,mirror,mirror+speed
+    .venv/bin/python bench/bench_recognition.py --folders cmu,cmu-more --split cmu:cmu-more
+
+Printed besides: the recall of each class and the window accuracy of each
+test subject, one column per variant (``--augment`` asks what changes for
+which person).
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ from motiond.daemon.pipeline import PipelineSettings
 from motiond.data import data_root
 from motiond.io.labels import IndexRow, read_index
 from motiond.trainer.evaluate import evaluate
-from motiond.trainer.folds import subject_folds
+from motiond.trainer.folds import Fold, subject_folds
 from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.scores import classification_report, file_accuracy
 from motiond.trainer.train import TrainConfig, train
@@ -144,6 +150,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(e.g. default,invariants+centroid+fit)",
     )
     parser.add_argument(
+        "--split",
+        default=None,
+        metavar="TRAIN:TEST",
+        help="instead of the subject folds, one split: train on every trial of data folder "
+        "TRAIN, test on those of TEST (e.g. cmu:cmu-more, new people only)",
+    )
+    parser.add_argument(
+        "--augment",
+        default=None,
+        help="comma-separated augmentation sets of the prototypes, each a variant sharing "
+        "the class fits (none, mirror, speed, mirror+speed; default: the training default); "
+        "+fits also fits the class GPDMs on the copies (augment_fits)",
+    )
+    parser.add_argument(
         "--centres",
         default=None,
         help="comma-separated projection_centres values, each a variant of every mode "
@@ -167,8 +187,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     blocks: list[str | None] = [None]
     if args.blocks:
         blocks = [None if b == "default" else b for b in args.blocks.split(",")]
+    augments: list[str | None] = [None]
+    if args.augment:
+        augments = [a.strip() for a in args.augment.split(",")]
     # Variant name -> (mode, projection_centres, crossfit_folds, crossfit_rounds,
-    # crossfit_init, crossfit_align, descriptor blocks): one column per variant.
+    # crossfit_init, crossfit_align, descriptor blocks, augmentation): one column per variant.
     variants = {
         m
         + ("" if c is None else f"/c{c}")
@@ -176,7 +199,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         + ("" if r is None else f"/cr{r}")
         + ("" if i is None else f"/{i}")
         + ("" if a is None else ("/aligned" if a else "/unaligned"))
-        + ("" if b is None else f"/{b}"): (m, c, f, r, i, a, b)
+        + ("" if b is None else f"/{b}")
+        + ("" if g is None else f"/{g}"): (m, c, f, r, i, a, b, g)
         for m in mode_names
         for c in centres
         for f in crossfits
@@ -184,6 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for i in cf_inits
         for a in cf_aligns
         for b in blocks
+        for g in augments
     }
     modes = list(variants)
 
@@ -200,6 +225,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         for it in find_labelled(folder, index, classes=[c for c in CLASSES if c in present]):
             items[f"{name}/{it.path.relative_to(folder)}"] = it
     folds = subject_folds(rows, classes=CLASSES)
+    if args.split:
+        train_folder, test_folder = args.split.split(":")
+        keys = sorted(items)
+        folds = [
+            Fold(
+                f"{train_folder}->{test_folder}",
+                tuple(k for k in keys if k.startswith(f"{train_folder}/")),
+                tuple(k for k in keys if k.startswith(f"{test_folder}/")),
+            )
+        ]
     if args.folds:
         folds = folds[: args.folds]
     motions = {it.path: it.load() for it in items.values()}
@@ -209,11 +244,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     caches: dict[str, dict] = {m: {} for m in mode_names}
+    feature_cache: dict = {}  # the augmented copies' features, shared by every variant
     excluded = set(args.exclude_class)
     unseen = {m: [0, 0] for m in modes}  # windows of excluded classes, of which unknown
     # Per window: (excluded?, distance, calibration mean, std) for other rejection_k.
     margins: dict[str, list[tuple[bool, float, float, float]]] = {m: [] for m in modes}
     pooled = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
+    # Per test subject: windows right, windows (known classes only).
+    by_subject: dict[str, dict[str, list[int]]] = {m: {} for m in modes}
+    subject_of = {it.path: f"{it.group} {it.label}" for it in items.values()}
     # The same windows' own nearest class: no smoothing, no rejection.
     raw = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
     print(f"{'fold':<22} {'kind':<7} {'test':>4} " + " ".join(f"{m:>8}" for m in modes))
@@ -227,9 +266,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            base_mode, n_centres, n_crossfit, n_cf_rounds, n_cf_init, n_align, n_blocks = variants[
-                mode
-            ]
+            (
+                base_mode,
+                n_centres,
+                n_crossfit,
+                n_cf_rounds,
+                n_cf_init,
+                n_align,
+                n_blocks,
+                augment,
+            ) = variants[mode]
+            if augment is not None:
+                names = [] if augment == "none" else augment.split("+")
+                # "fits": the copies also in the class fits (augment_fits; fits of its own).
+                extra["augment_fits"] = "fits" in names
+                extra["augment"] = tuple(n for n in names if n != "fits")
             if n_blocks is not None:
                 extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
             if n_centres is not None:
@@ -249,7 +300,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n_jobs=args.jobs,
                 **extra,
             )
-            trained = train(train_items, cfg, motions=motions, model_cache=caches[base_mode])
+            trained = train(
+                train_items,
+                cfg,
+                motions=motions,
+                model_cache=caches[base_mode],
+                feature_cache=feature_cache,
+            )
             settings = PipelineSettings(
                 max_streams=len(test_items) + 1, rejection=not args.no_rejection
             )
@@ -275,6 +332,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 fold_pool.y_true += [it.label] * len(labels)
                 fold_pool.y_pred += labels
                 fold_pool.files += [str(it.path)] * len(labels)
+                right = sum(lab == it.label for lab in labels)
+                by_subject[mode].setdefault(subject_of[it.path], [0, 0])
+                by_subject[mode][subject_of[it.path]][0] += right
+                by_subject[mode][subject_of[it.path]][1] += len(labels)
             pooled[mode]["all"].add(fold_pool)
             pooled[mode][fold.kind].add(fold_pool)
             raw[mode]["all"].add(raw_pool)
@@ -316,6 +377,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{mode:<8} rejection_k {k:.0f}: known windows rejected {k_rate:.3f}"
                 + (f", never-trained -> unknown {u_rate:.3f}" if excluded else "")
             )
+    print("\nrecall per class (pooled windows)")
+    print(f"{'class':<12} " + " ".join(f"{m:>16}" for m in modes))
+    reports = {
+        m: classification_report(pooled[m]["all"].y_true, pooled[m]["all"].y_pred, CLASSES)
+        for m in modes
+    }
+    for i, c in enumerate(CLASSES):
+        print(f"{c:<12} " + " ".join(f"{reports[m].recall[i]:>16.3f}" for m in modes))
+    print("\nwindow accuracy per test subject and class (windows right / windows)")
+    print(f"{'subject class':<16} " + " ".join(f"{m:>16}" for m in modes))
+    for key in sorted(set().union(*(by_subject[m] for m in modes))):
+        cells = []
+        for m in modes:
+            right, n = by_subject[m].get(key, (0, 0))
+            cells.append(f"{right / max(n, 1):.3f} ({right:>4}/{n:<4})")
+        print(f"{key:<16} " + " ".join(f"{c:>16}" for c in cells))
     for mode in modes:
         p = pooled[mode]["all"]
         print(f"\n{mode}: pooled over all folds")

@@ -60,6 +60,7 @@ from motiond.models.recogniser import (
     recogniser_from_files,
 )
 from motiond.models.recognition import BLOCKS, DescriptorSpec, window_descriptors, window_sums
+from motiond.trainer.augment import SPEED_RANGE, change_speed, mirror
 from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.crossfit import (
@@ -74,6 +75,7 @@ from motiond.trainer.labelled import LabelledFile, load_items
 from motiond.trainer.onnx_export import build_projection_graph
 
 __all__ = [
+    "AUGMENTATIONS",
     "MODES",
     "TrainConfig",
     "TrainedBundle",
@@ -85,6 +87,8 @@ __all__ = [
 logger = logging.getLogger("motiond.trainer.train")
 
 MODES = ("motiond", "paper")
+#: The augmentations of ``TrainConfig.augment``, in the order they are applied.
+AUGMENTATIONS = ("mirror", "speed")
 #: Default of ``TrainConfig.projection_centres`` (docs/training.md says why).
 PROJECTION_CENTRES = 200
 #: Default of ``TrainConfig.fit_centres`` (docs/training.md says why).
@@ -171,6 +175,19 @@ class TrainConfig:
         Where each held-out fit starts: ``"full"`` (the full class model, then
         ``crossfit_rounds`` rounds) or ``"scratch"`` (an ordinary class fit of
         ``gpdm_rounds`` rounds on the remaining trials).
+    augment : tuple of str
+        Augmented copies of every training trial that add prototypes, among
+        :data:`AUGMENTATIONS` (:mod:`motiond.trainer.augment`): ``mirror``
+        (left and right exchanged), ``speed`` (each copy so far also played
+        at every ``augment_speeds`` factor). The GPDM fits, the
+        preprocessing and the graph stay those of the trials themselves.
+    augment_speeds : tuple of float
+        The speed factors of ``speed``.
+    augment_fits : bool
+        Also fit the class GPDMs (and the held-out ones) on the augmented
+        copies, within the same ``max_frames`` budget per class.
+    mirror_axis : str
+        The lateral world axis ``mirror`` reflects (``x`` for CMU).
     n_jobs : int
         Parallel GPDM fits (local processes).
     name : str
@@ -203,6 +220,10 @@ class TrainConfig:
     crossfit_rounds: int = 0
     crossfit_init: str = "full"
     crossfit_align: bool = False
+    augment: tuple[str, ...] = ()
+    augment_speeds: tuple[float, ...] = (0.8, 1.25)
+    augment_fits: bool = False
+    mirror_axis: str = "x"
     n_jobs: int = 1
     name: str = ""
     model_version: str = "1"
@@ -227,6 +248,7 @@ class TrainConfig:
         if len(set(blocks)) != len(blocks):
             raise ConfigError(f"descriptor_blocks names a block twice: {list(blocks)}")
         object.__setattr__(self, "descriptor_blocks", tuple(blocks))
+        self._check_augment()
         for name in (
             "rate",
             "window_seconds",
@@ -291,6 +313,40 @@ class TrainConfig:
                 f"hop_seconds={self.hop_seconds} is longer than window_seconds="
                 f"{self.window_seconds}: frames between windows would never be classified "
                 "(and serve would refuse the bundle); use a hop <= the window"
+            )
+
+    def _check_augment(self) -> None:
+        names = self.augment
+        if not isinstance(names, list | tuple) or any(a not in AUGMENTATIONS for a in names):
+            raise ConfigError(
+                f"augment must be a list of names among {list(AUGMENTATIONS)} "
+                f"(empty: no augmentation), got {names!r}"
+            )
+        if len(set(names)) != len(names):
+            raise ConfigError(f"augment names an augmentation twice: {list(names)}")
+        # Applied in AUGMENTATIONS order whatever the order given: one setting, one result.
+        object.__setattr__(self, "augment", tuple(a for a in AUGMENTATIONS if a in names))
+        speeds = self.augment_speeds
+        lo, hi = SPEED_RANGE
+        if (
+            not isinstance(speeds, list | tuple)
+            or not speeds
+            or any(
+                isinstance(f, bool) or not isinstance(f, int | float) or not lo <= f <= hi
+                for f in speeds
+            )
+        ):
+            raise ConfigError(
+                f"augment_speeds must be a non-empty list of speed factors in [{lo}, {hi}] "
+                f"(e.g. [0.8, 1.25]), got {speeds!r}"
+            )
+        object.__setattr__(self, "augment_speeds", tuple(float(f) for f in speeds))
+        if not isinstance(self.augment_fits, bool):
+            raise ConfigError(f"augment_fits must be true or false, got {self.augment_fits!r}")
+        if self.mirror_axis not in ("x", "y", "z"):
+            raise ConfigError(
+                f"mirror_axis must be the lateral world axis 'x', 'y' or 'z', "
+                f"got {self.mirror_axis!r}"
             )
 
     def label_rule_spec(self) -> dict[str, Any]:
@@ -435,6 +491,7 @@ def train(
     *,
     motions: Mapping[Path, Motion] | None = None,
     model_cache: dict[tuple[Any, ...], GPDM] | None = None,
+    feature_cache: dict[tuple[Any, ...], np.ndarray] | None = None,
 ) -> TrainedBundle:
     """Fit everything a bundle holds.
 
@@ -452,6 +509,10 @@ def train(
         the features the Preprocessor centred (its scale is 1), so a GPDM
         fitted under another call's preprocessing mean is reused with its
         ``mean_`` moved by the difference of the two means.
+    feature_cache : dict, optional
+        Reuse of the augmented copies' features across calls
+        (cross-validation, variants): keyed by the trial, the copy and the
+        preprocessing layout.
     """
     cfg = config or TrainConfig()
     t_start = time.perf_counter()
@@ -462,6 +523,9 @@ def train(
         target_rate=cfg.rate, root_joint=cfg.root_joint, exclude_joints=cfg.exclude_joints
     ).fit(ordered)
     feats = {it: prep.features(loaded[it]) for it in items}
+    # The augmented copies' features: prototypes always, fits with augment_fits.
+    copies = {it: _augmented_features(it, loaded[it], prep, cfg, feature_cache) for it in items}
+    fit_copies = copies if cfg.augment_fits else {}
     classes = list(dict.fromkeys(it.label for it in items))
     if len(classes) < 2 and cfg.mode == "motiond":
         logger.warning(
@@ -484,6 +548,11 @@ def train(
         cfg.exclude_joints,
         *sorted(gpdm_params.items()),
         prep.scale_.tobytes(),  # the reuse below holds for one scale only
+        *(
+            ("augment", cfg.augment, cfg.augment_speeds, cfg.mirror_axis)
+            if cfg.augment_fits and cfg.augment
+            else ()
+        ),
     )
     for space, its in by_space.items():
         key = (space, tuple(sorted(str(it) for it in its)), settings_key)
@@ -491,7 +560,11 @@ def train(
         if model_cache is not None and key in model_cache:
             models[space] = _recentred(model_cache[key], prep)
         else:
-            need[space] = [(feats[it] - prep.mean_) / prep.scale_ for it in its]
+            need[space] = [
+                (f - prep.mean_) / prep.scale_
+                for it in its
+                for f in (feats[it], *fit_copies.get(it, ()))
+            ]
     fit_summary: dict[str, dict[str, Any]] = {}
     if need:
         fitted = fit_class_models(
@@ -515,7 +588,7 @@ def train(
                 model_cache[keys[space]] = _recentred(fitted.models[space], prep, at_fit=True)
     models = {space: models[space] for space in by_space}
     held_out, crossfit_summary = _crossfit(
-        by_space, items, models, prep, feats, cfg, gpdm_params, keys, model_cache
+        by_space, items, models, prep, feats, fit_copies, cfg, gpdm_params, keys, model_cache
     )
     reductions: dict[str, dict[str, Any]] = {}
     if cfg.projection_centres:
@@ -574,24 +647,33 @@ def train(
     session = load_session(graph)
     rows, labels, groups = [], [], []
     space_index = {space: i for i, space in enumerate(models)}
+    n_augmented = 0
     for it in items:
-        if with_fit:
-            lat32, fit32 = run_projection_fit(session, feats[it])
-            lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
-        else:
-            lat, fit = run_projection(session, feats[it]).astype(np.float64), None
-        for space, held in held_out.get(it.path, {}).items():
-            z = (feats[it] - prep.mean_) / prep.scale_
-            lat[:, space_index[space]] = held.project(z)
-            if fit is not None:
-                fit[:, space_index[space]] = fit_costs(held.model, z)
-        sums = window_sums(lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit)
-        if sums.moments.shape[0] == 0:
-            logger.warning("%s: shorter than one window; no prototypes from it", it)
-            continue
-        rows.append(window_descriptors(spec, sums))
-        labels += [it.label] * sums.moments.shape[0]
-        groups += [str(it.path)] * sums.moments.shape[0]
+        # The trial, then its augmented copies: same label, same group (a copy is
+        # never the "other trial" its source's threshold is calibrated against).
+        for k, x in enumerate((feats[it], *copies[it])):
+            if with_fit:
+                lat32, fit32 = run_projection_fit(session, x)
+                lat, fit = lat32.astype(np.float64), fit32.astype(np.float64)
+            else:
+                lat, fit = run_projection(session, x).astype(np.float64), None
+            for space, held in held_out.get(it.path, {}).items():
+                z = (x - prep.mean_) / prep.scale_
+                lat[:, space_index[space]] = held.project(z)
+                if fit is not None:
+                    fit[:, space_index[space]] = fit_costs(held.model, z)
+            sums = window_sums(
+                lat, spec.window, cfg.prototype_hop_frames, rule=spec.rule, extras=fit
+            )
+            n = sums.moments.shape[0]
+            if n == 0:
+                if k == 0:
+                    logger.warning("%s: shorter than one window; no prototypes from it", it)
+                continue
+            rows.append(window_descriptors(spec, sums))
+            labels += [it.label] * n
+            groups += [str(it.path)] * n
+            n_augmented += n if k else 0
     if not rows:
         raise ConfigError(f"no training file is as long as one window ({cfg.window_seconds} s)")
     missing = [c for c in classes if c not in set(labels)]
@@ -604,6 +686,10 @@ def train(
     manifest["classes"] = list(matcher.classes_)
     manifest["thresholds"] = dict(zip(matcher.classes_, matcher.thresholds_.tolist(), strict=True))
     manifest["training"]["prototypes"] = int(matcher.prototypes_.shape[0])
+    manifest["training"]["augment"] = {
+        "copies": _copy_names(cfg),
+        "prototypes": n_augmented,
+    }
     manifest["training"]["per_class"] = {
         c: {
             "files": sum(it.label == c for it in items),
@@ -618,12 +704,66 @@ def train(
     )
 
 
+def _copy_names(cfg: TrainConfig) -> list[str]:
+    """The augmented copies of each trial, in the order :func:`_augmented_features` makes them."""
+    names = [""]
+    if "mirror" in cfg.augment:
+        names.append("mirror")
+    if "speed" in cfg.augment:
+        names += [
+            "+".join(p for p in (base, f"speed {f:g}") if p)
+            for base in list(names)
+            for f in cfg.augment_speeds
+        ]
+    return names[1:]
+
+
+def _augmented_features(
+    item: LabelledFile,
+    motion: Motion,
+    prep: Preprocessor,
+    cfg: TrainConfig,
+    cache: dict[tuple[Any, ...], np.ndarray] | None = None,
+) -> list[np.ndarray]:
+    """The (T_k, F) features of the augmented copies of a trial (none without ``augment``).
+
+    ``cfg.augment`` in :data:`AUGMENTATIONS` order: ``mirror`` adds the mirror
+    image, ``speed`` every copy so far at each of ``cfg.augment_speeds``
+    (names as :func:`_copy_names`). ``cache``: features of copies made
+    before, keyed by the trial, the copy and the preprocessing layout (the
+    features before centring depend on nothing else).
+    """
+    layout = (prep.input_channels_, prep.root_order_, prep.up_axis_, prep.rate_)
+    out = []
+    for name in _copy_names(cfg):
+        key = ("augment", str(item), name, cfg.mirror_axis, *layout)
+        if cache is not None and key in cache:
+            out.append(cache[key])
+            continue
+        copy = motion
+        try:
+            for step in name.split("+"):
+                if step == "mirror":
+                    copy = mirror(copy, lateral_axis=cfg.mirror_axis)
+                else:  # "speed <factor>"
+                    copy = change_speed(copy, float(step.split()[1]))
+        except SpecError as exc:
+            raise ConfigError(
+                f"{item}: cannot augment it ({exc}); set augment = [] or fix the setting"
+            ) from None
+        out.append(prep.features(copy))
+        if cache is not None:
+            cache[key] = out[-1]
+    return out
+
+
 def _crossfit(
     by_space: Mapping[str, Sequence[LabelledFile]],
     items: Sequence[LabelledFile],
     models: Mapping[str, GPDM],
     prep: Preprocessor,
     feats: Mapping[LabelledFile, np.ndarray],
+    fit_copies: Mapping[LabelledFile, Sequence[np.ndarray]],
     cfg: TrainConfig,
     gpdm_params: Mapping[str, Any],
     keys: Mapping[str, tuple[Any, ...]],
@@ -662,9 +802,10 @@ def _crossfit(
             continue
         held = set(h.held)
         need[name] = [
-            (feats[it] - prep.mean_) / prep.scale_
+            (f - prep.mean_) / prep.scale_
             for it in by_space[h.space]
             if it.path not in held
+            for f in (feats[it], *fit_copies.get(it, ()))
         ]
         if not scratch:
             inits[name] = models[h.space]
