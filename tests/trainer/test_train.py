@@ -267,7 +267,7 @@ def test_scratch_held_out_fits_are_ordinary_fits_aligned_to_the_full_model(quick
 
 def test_augmented_copies_add_prototypes_and_leave_the_fits(quick: tuple) -> None:
     items, _ = quick
-    base = replace(QUICK, crossfit_folds=0)
+    base = replace(QUICK, crossfit_folds=0, augment=())
     cache: dict = {}
     plain = train(items[:-1], base, model_cache=cache)
     n_fits = len(cache)
