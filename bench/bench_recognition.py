@@ -42,9 +42,10 @@ which person).
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -171,44 +172,49 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
-    centres = [int(c) for c in args.centres.split(",")] if args.centres else [None]
-    crossfits = [int(c) for c in args.crossfit_folds.split(",")] if args.crossfit_folds else [None]
-    cf_rounds = (
-        [int(r) for r in args.crossfit_rounds.split(",")] if args.crossfit_rounds else [None]
-    )
-    cf_inits: list[str | None] = (
-        [i.strip() for i in args.crossfit_init.split(",")] if args.crossfit_init else [None]
-    )
-    cf_aligns: list[bool | None] = (
-        [a.strip() == "on" for a in args.crossfit_align.split(",")]
-        if args.crossfit_align
-        else [None]
-    )
-    blocks: list[str | None] = [None]
-    if args.blocks:
-        blocks = [None if b == "default" else b for b in args.blocks.split(",")]
-    augments: list[str | None] = [None]
-    if args.augment:
-        augments = [a.strip() for a in args.augment.split(",")]
-    # Variant name -> (mode, projection_centres, crossfit_folds, crossfit_rounds,
-    # crossfit_init, crossfit_align, descriptor blocks, augmentation): one column per variant.
-    variants = {
-        m
-        + ("" if c is None else f"/c{c}")
-        + ("" if f is None else f"/cf{f}")
-        + ("" if r is None else f"/cr{r}")
-        + ("" if i is None else f"/{i}")
-        + ("" if a is None else ("/aligned" if a else "/unaligned"))
-        + ("" if b is None else f"/{b}")
-        + ("" if g is None else f"/{g}"): (m, c, f, r, i, a, b, g)
+
+    # Each option is an axis of choices (name suffix, training-setting overrides); a
+    # variant, one column of the tables, takes one choice per axis.
+    def axis(
+        raw: str | None, choice: Callable[[str], tuple[str, dict[str, Any]]]
+    ) -> list[tuple[str, dict[str, Any]]]:
+        return [choice(v.strip()) for v in raw.split(",")] if raw else [("", {})]
+
+    def augment_choice(v: str) -> tuple[str, dict[str, Any]]:
+        names = [] if v == "none" else v.split("+")
+        # "fits": the copies also in the class fits (augment_fits; fits of its own).
+        return f"/{v}", {
+            "augment_fits": "fits" in names,
+            "augment": tuple(n for n in names if n != "fits"),
+        }
+
+    axes = [
+        axis(args.centres, lambda v: (f"/c{v}", {"projection_centres": int(v)})),
+        axis(args.crossfit_folds, lambda v: (f"/cf{v}", {"crossfit_folds": int(v)})),
+        axis(args.crossfit_rounds, lambda v: (f"/cr{v}", {"crossfit_rounds": int(v)})),
+        axis(args.crossfit_init, lambda v: (f"/{v}", {"crossfit_init": v})),
+        axis(
+            args.crossfit_align,
+            lambda v: ("/aligned" if v == "on" else "/unaligned", {"crossfit_align": v == "on"}),
+        ),
+        axis(
+            args.blocks,
+            lambda v: (
+                ("", {})
+                if v == "default"
+                else (f"/{v}", {"descriptor_blocks": tuple(v.split("+"))})
+            ),
+        ),
+        axis(args.augment, augment_choice),
+    ]
+    # Variant name -> (mode, its training-setting overrides).
+    variants: dict[str, tuple[str, dict[str, Any]]] = {
+        m + "".join(name for name, _ in combo): (
+            m,
+            {k: v for _, over in combo for k, v in over.items()},
+        )
         for m in mode_names
-        for c in centres
-        for f in crossfits
-        for r in cf_rounds
-        for i in cf_inits
-        for a in cf_aligns
-        for b in blocks
-        for g in augments
+        for combo in itertools.product(*axes)
     }
     modes = list(variants)
 
@@ -266,33 +272,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra: dict[str, Any] = {}
             if args.bc_width_scale is not None:
                 extra["bc_width_scale"] = args.bc_width_scale
-            (
-                base_mode,
-                n_centres,
-                n_crossfit,
-                n_cf_rounds,
-                n_cf_init,
-                n_align,
-                n_blocks,
-                augment,
-            ) = variants[mode]
-            if augment is not None:
-                names = [] if augment == "none" else augment.split("+")
-                # "fits": the copies also in the class fits (augment_fits; fits of its own).
-                extra["augment_fits"] = "fits" in names
-                extra["augment"] = tuple(n for n in names if n != "fits")
-            if n_blocks is not None:
-                extra["descriptor_blocks"] = tuple(n_blocks.split("+"))
-            if n_centres is not None:
-                extra["projection_centres"] = n_centres
-            if n_crossfit is not None:
-                extra["crossfit_folds"] = n_crossfit
-            if n_cf_rounds is not None:
-                extra["crossfit_rounds"] = n_cf_rounds
-            if n_cf_init is not None:
-                extra["crossfit_init"] = n_cf_init
-            if n_align is not None:
-                extra["crossfit_align"] = n_align
+            base_mode, overrides = variants[mode]
+            extra.update(overrides)
             cfg = TrainConfig(
                 mode=base_mode,
                 gpdm_rounds=args.rounds,
