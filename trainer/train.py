@@ -239,15 +239,10 @@ class TrainConfig:
         ):
             raise ConfigError(f"exclude_joints must be a list of joint names, got {joints!r}")
         object.__setattr__(self, "exclude_joints", tuple(joints))  # a TOML list, kept as tuple
-        blocks = self.descriptor_blocks
-        if not isinstance(blocks, list | tuple) or any(b not in BLOCKS for b in blocks):
-            raise ConfigError(
-                f"descriptor_blocks must be a list of names among {list(BLOCKS)} "
-                f"(empty: the mode's default), got {blocks!r}"
-            )
-        if len(set(blocks)) != len(blocks):
-            raise ConfigError(f"descriptor_blocks names a block twice: {list(blocks)}")
-        object.__setattr__(self, "descriptor_blocks", tuple(blocks))
+        blocks = _distinct_names(
+            "descriptor_blocks", self.descriptor_blocks, BLOCKS, "the mode's default"
+        )
+        object.__setattr__(self, "descriptor_blocks", blocks)
         self._check_augment()
         for name in (
             "rate",
@@ -316,14 +311,7 @@ class TrainConfig:
             )
 
     def _check_augment(self) -> None:
-        names = self.augment
-        if not isinstance(names, list | tuple) or any(a not in AUGMENTATIONS for a in names):
-            raise ConfigError(
-                f"augment must be a list of names among {list(AUGMENTATIONS)} "
-                f"(empty: no augmentation), got {names!r}"
-            )
-        if len(set(names)) != len(names):
-            raise ConfigError(f"augment names an augmentation twice: {list(names)}")
+        names = _distinct_names("augment", self.augment, AUGMENTATIONS, "no augmentation")
         # Applied in AUGMENTATIONS order whatever the order given: one setting, one result.
         object.__setattr__(self, "augment", tuple(a for a in AUGMENTATIONS if a in names))
         speeds = self.augment_speeds
@@ -429,6 +417,20 @@ class TrainedBundle:
     class_models: dict[str, GPDM] = field(repr=False)
     seconds: float = 0.0
     held_out: dict[Path, dict[str, HeldOutFit]] = field(default_factory=dict, repr=False)
+
+
+def _distinct_names(
+    setting: str, value: Any, allowed: Sequence[str], empty: str
+) -> tuple[str, ...]:
+    """A list setting of distinct names among ``allowed``, as a tuple (TOML gives lists)."""
+    if not isinstance(value, list | tuple) or any(v not in allowed for v in value):
+        raise ConfigError(
+            f"{setting} must be a list of names among {list(allowed)} (empty: {empty}), "
+            f"got {value!r}"
+        )
+    if len(set(value)) != len(value):
+        raise ConfigError(f"{setting} names one value twice: {list(value)}")
+    return tuple(value)
 
 
 def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM:
