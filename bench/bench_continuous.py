@@ -28,11 +28,13 @@ Run from the repository root (training ~4-5 min on 2 cores)::
     nice -n 10 .venv/bin/python bench/bench_continuous.py               # default rules grid
     .venv/bin/python bench/bench_continuous.py --model build/bench-continuous/bundle --plot
     .venv/bin/python bench/bench_continuous.py --rounds 20 --max-frames 150   # quick look
+    .venv/bin/python bench/bench_continuous.py --model M --onset 0,0.5,1   # with onsets
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import sys
 import time
@@ -270,6 +272,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="write latency_vs_flicker.png and the timelines of every rule's best into --out",
     )
     ap.add_argument("--rules", help="only these rules (comma-separated)")
+    ap.add_argument(
+        "--onset",
+        default="0",
+        help="comma-separated onset_margin values, each with every rule of the grid "
+        "(0: the first window's label; e.g. 0,0.5,1)",
+    )
     args = ap.parse_args(argv)
     data = args.data or data_root()
     out = args.out
@@ -290,9 +298,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     minutes = 0.0
     rows = []
     wanted = set(args.rules.split(",")) if args.rules else None
-    for rule in GRID:
-        if wanted is not None and rule["rule"] not in wanted:
+    onsets = [float(v) for v in args.onset.split(",")]
+    for base, onset in itertools.product(GRID, onsets):
+        if wanted is not None and base["rule"] not in wanted:
             continue
+        rule = {**base, "onset_margin": onset} if len(onsets) > 1 or onset else base
         settings = PipelineSettings(
             max_streams=len(STREAMS) + 1,
             rule=rule["rule"],
@@ -300,6 +310,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             hysteresis_margin=rule.get("margin"),
             hysteresis_windows=rule.get("windows") if rule["rule"] == "hysteresis" else None,
             switch_cost=rule.get("switch_cost"),
+            onset_margin=onset,
         )
         ev = evaluate_continuous(model, streams, settings=settings)
         rows.append(Row(rule, ev))

@@ -33,6 +33,13 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
     .venv/bin/python bench/bench_recognition.py --modes motiond --augment none,mirror,mirror+speed
     .venv/bin/python bench/bench_recognition.py --folders cmu,cmu-more --split cmu:cmu-more
+    .venv/bin/python bench/bench_recognition.py --modes motiond --dump build/windows.npz
+
+``--dump`` writes every test file's window evidence (per window the distance
+to each class and the matcher's rejection, before any label rule) with its
+variant, fold, subject and label, so that published-label rules can be
+compared offline on every file's opening and changes (``np.load`` it with
+``allow_pickle=False``: the arrays are documented in :func:`write_dump`).
 
 Printed besides: the recall of each class and the window accuracy of each
 test subject, one column per variant (``--augment`` asks what changes for
@@ -50,11 +57,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from threadpoolctl import threadpool_limits
 
 from motiond.daemon.pipeline import PipelineSettings
 from motiond.data import data_root
 from motiond.io.labels import IndexRow, read_index
+from motiond.models.motion import Motion
+from motiond.models.recogniser import Recogniser
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.folds import Fold, subject_folds
 from motiond.trainer.labelled import LabelledFile, find_labelled
@@ -94,6 +104,68 @@ def summary(p: Pooled) -> str:
         f"windows {rep.n:5d}  acc {rep.accuracy:.3f}  macro-F1 {rep.macro_f1:.3f}  "
         f"files {facc:.3f} of {n_files}  rejected {rep.rejection_rate:.3f}  "
         f"{1000 * p.seconds / max(p.windows, 1):.3f} ms/window"
+    )
+
+
+def window_evidence(
+    model: Recogniser,
+    items: Sequence[LabelledFile],
+    settings: PipelineSettings,
+    motions: dict[Path, Motion],
+    variant: str,
+    fold: Fold,
+) -> list[dict[str, Any]]:
+    """Each file's windows before any label rule: class distances and rejections.
+
+    The files are streamed again with each window's own label published
+    (majority of 1) and every class listed, so ``label == unknown`` is the
+    matcher's rejection and ``top`` holds the distance to every class.
+    """
+    own = replace(settings, rule="majority", smoothing=1, top_k=len(model.classes))
+    ev = evaluate(model, items, settings=own, motions=motions)
+    out = []
+    for it in items:
+        preds = ev.predictions[str(it.path)]
+        dist = np.full((len(preds), len(CLASSES)), np.inf)
+        for i, p in enumerate(preds):
+            for name, d in p.top:
+                dist[i, CLASSES.index(name)] = d
+        out.append(
+            {
+                "variant": variant,
+                "fold": fold.name,
+                "kind": fold.kind,
+                "path": str(it.path),
+                "subject": str(it.group),
+                "label": it.label,
+                "distances": dist,
+                "rejected": np.array([p.label == "unknown" for p in preds]),
+                "t_end": np.array([p.time_end for p in preds]),
+            }
+        )
+    return out
+
+
+def write_dump(path: Path, files: list[dict[str, Any]], classes: Sequence[str]) -> None:
+    """Write :func:`window_evidence` of every file to one npz.
+
+    Arrays: ``classes`` (C,) str; per file f (F files) ``variant``, ``fold``,
+    ``kind``, ``path``, ``subject``, ``label`` (F,) str and ``start`` (F + 1,)
+    int, the rows of file f being ``start[f]:start[f + 1]`` of the (W,)
+    stacked windows ``distances`` (W, C) float (inf: a class the fold did not
+    train), ``rejected`` (W,) bool and ``t_end`` (W,) float seconds.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    start = np.cumsum([0] + [len(f["rejected"]) for f in files])
+    keys = ("variant", "fold", "kind", "path", "subject", "label")
+    np.savez_compressed(
+        path,
+        classes=np.array(classes),
+        start=start,
+        distances=np.concatenate([f["distances"] for f in files]),
+        rejected=np.concatenate([f["rejected"] for f in files]),
+        t_end=np.concatenate([f["t_end"] for f in files]),
+        **{k: np.array([f[k] for f in files]) for k in keys},
     )
 
 
@@ -169,6 +241,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="comma-separated projection_centres values, each a variant of every mode "
         "sharing its GPDM fits (default: the training default only)",
+    )
+    parser.add_argument(
+        "--dump",
+        type=Path,
+        default=None,
+        metavar="NPZ",
+        help="write every test file's per-window class distances and rejections (npz)",
     )
     args = parser.parse_args(argv)
     mode_names = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -261,6 +340,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     subject_of = {it.path: f"{it.group} {it.label}" for it in items.values()}
     # The same windows' own nearest class: no smoothing, no rejection.
     raw = {m: {k: Pooled() for k in ("all", "subject", "trial")} for m in modes}
+    dumped: list[dict[str, Any]] = []
     print(f"{'fold':<22} {'kind':<7} {'test':>4} " + " ".join(f"{m:>8}" for m in modes))
     for fold in folds:
         train_items: list[LabelledFile] = [
@@ -292,6 +372,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 max_streams=len(test_items) + 1, rejection=not args.no_rejection
             )
             ev = evaluate(trained.model, test_items, settings=settings, motions=motions)
+            if args.dump is not None:
+                dumped += window_evidence(trained.model, test_items, settings, motions, mode, fold)
             fold_pool = Pooled(seconds=ev.seconds, windows=ev.windows)
             raw_pool = Pooled(seconds=ev.seconds, windows=ev.windows)
             calib = trained.model.matcher.calibration_
@@ -381,6 +463,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = raw[mode]["all"]
         print(f"\n{mode}: pooled over all folds, own windows (no smoothing, no rejection)")
         print(classification_report(r.y_true, r.y_pred, CLASSES).format())
+    if args.dump is not None:
+        write_dump(args.dump, dumped, CLASSES)
+        print(f"\nwrote {len(dumped)} files' window evidence to {args.dump}")
     print(f"\ntotal {time.perf_counter() - t_start:.0f} s", file=sys.stderr)
     return 0
 

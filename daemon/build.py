@@ -40,6 +40,7 @@ def pipeline_settings(config: DaemonConfig, model: Recogniser) -> PipelineSettin
         hysteresis_margin=config.hysteresis_margin,
         hysteresis_windows=config.hysteresis_windows,
         switch_cost=config.switch_cost,
+        onset_margin=config.onset_margin,
         publish_mode=config.publish_mode,
         top_k=config.top_k,
         rejection=config.rejection,
@@ -60,8 +61,9 @@ def smoke_test(model: Recogniser, settings: PipelineSettings) -> None:
         If no prediction comes out, or one is not finite (the bundle loads
         but cannot classify).
     """
-    # The scratch stream is not a client's: whichever shard this daemon is, it is taken.
-    scratch = Pipeline(model, replace(settings, shard_index=0, shard_count=1))
+    # The scratch stream is not a client's: whichever shard this daemon is, it is taken;
+    # and every window is published (in "change" mode a stream of unknown sends nothing).
+    scratch = Pipeline(model, replace(settings, shard_index=0, shard_count=1, publish_mode="every"))
     n = math.ceil((scratch.window + scratch.hop) * model.input_rate / model.rate) + 16
     zeros = np.zeros((n, len(model.channels)), dtype=np.float32)
     try:

@@ -242,6 +242,14 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         minimum=0,
     ),
     Setting(
+        "onset_margin",
+        float,
+        None,
+        "the lead (log-score) of the window that opens a stream's first label "
+        "(0: the first window's label; unset: the bundle's)",
+        minimum=0,
+    ),
+    Setting(
         "publish_mode",
         str,
         "every",
@@ -355,6 +363,7 @@ class DaemonConfig:
     hysteresis_margin: float | None
     hysteresis_windows: int | None
     switch_cost: float | None
+    onset_margin: float | None
     publish_mode: str
     top_k: int
     rejection: bool

@@ -106,6 +106,10 @@ class PipelineSettings:
         None: the bundle's.
     switch_cost : float or None
         Switching cost (log-score) of the ``forward`` rule; None: the bundle's.
+    onset_margin : float or None
+        The lead (log-score) of the window that opens a stream's first
+        class (:class:`~motiond.models.decoding.OnsetRule`; 0: the first
+        window's label); None: the bundle's.
     publish_mode : str
         ``"every"`` window, or only on ``"change"`` of the published label.
     top_k : int
@@ -132,6 +136,7 @@ class PipelineSettings:
     hysteresis_margin: float | None = None
     hysteresis_windows: int | None = None
     switch_cost: float | None = None
+    onset_margin: float | None = None
     publish_mode: str = "every"
     top_k: int = 3
     rejection: bool = True
@@ -144,7 +149,7 @@ class PipelineSettings:
     def __post_init__(self) -> None:
         if self.rule is not None and self.rule not in RULES:
             raise ConfigError(f"rule must be one of {RULES}, got {self.rule!r}")
-        for name in ("hysteresis_margin", "switch_cost"):
+        for name in ("hysteresis_margin", "switch_cost", "onset_margin"):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -220,7 +225,10 @@ class _Stream:
     out_seq: int = 0
     last_seen: float = 0.0
     decoder: DecoderState | None = None  # the published-label rule's state, from the first window
-    published: str | None = None
+    # What a subscriber holds: a new stream's label is unknown (publish_mode "change"
+    # sends its first class, not the opening's unknown); None after a restart, so
+    # that the next window's label is sent whatever it is.
+    published: str | None = UNKNOWN
     since: float | None = None  # time_end of the window that first published `published`
 
 
@@ -664,9 +672,10 @@ class Pipeline:
                 st.decoder = self.rule.start(len(self._states))
             label = self._states[st.decoder.update(scores[i])]
             time_end = st.t0 + end / rate
-            if label != st.published:
+            changed = label != st.published
+            if changed or st.since is None:
                 st.since = time_end
-            elif change_only:
+            if change_only and not changed:
                 continue
             st.published = label
             m0, m1, m2, m3 = invariants[i]
@@ -753,6 +762,10 @@ def _label_rule(settings: PipelineSettings, model: Recogniser) -> LabelRule:
     base = model.label_rule.to_dict()
     name = settings.rule or base["rule"]
     params: dict[str, Any] = dict(base) if name == base["rule"] else {"rule": name}
+    # The onset is no rule's own parameter: it carries over to another rule.
+    params["onset_margin"] = base.get("onset_margin", 0.0)
+    if settings.onset_margin is not None:
+        params["onset_margin"] = float(settings.onset_margin)
     if name == "majority":
         params.setdefault("windows", model.smoothing_windows)
     if settings.smoothing is not None and name == "majority":

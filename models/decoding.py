@@ -35,6 +35,16 @@ stream's state with ``update(scores) -> state index``:
   publishing ``argmax_j delta_t(j)`` (the end of the best label path so far;
   the published one kept on a tie). A larger cost is steadier and slower.
 
+Any rule may open a stream cautiously (:class:`OnsetRule`, the ``onset_margin``
+key of a rule's description): until a stream's first class is published it
+publishes unknown, and the first class is that of the first window whose
+argmax is a class leading every other class by at least the onset margin
+(log-score: the window is accepted, and its ``margin`` on the wire, the
+distance to the second-nearest class minus the nearest, is at least that). From that window on
+the rule runs as it would from a stream's first window. A stream's opening
+windows often show the standing or turning that begins most motions, which
+any class fits about equally well; the margin waits for the motion itself.
+
 :func:`decode` runs a rule over a whole sequence window by window;
 :func:`majority_batch`, :func:`hysteresis_batch` and :func:`forward_batch`
 are batch forms (many streams of equal length at once) the tests check the
@@ -63,11 +73,13 @@ __all__ = [
     "HysteresisRule",
     "LabelRule",
     "MajorityRule",
+    "OnsetRule",
     "decode",
     "distance_log_scores",
     "forward_batch",
     "hysteresis_batch",
     "majority_batch",
+    "onset_index",
     "rule_from_dict",
     "window_log_scores",
     "with_unknown",
@@ -458,6 +470,85 @@ def forward_batch(scores: ArrayLike, switch_cost: float) -> IntArray:
     return out
 
 
+# ----------------------------------------------------------------- onset
+
+
+@dataclass(frozen=True)
+class OnsetRule:
+    """Another rule, opened only by a window whose class leads by ``margin``.
+
+    Parameters
+    ----------
+    inner : LabelRule
+        The rule that runs from the opening window on.
+    margin : float
+        How far (log-score) the opening window's argmax, a class, must lead
+        every other class (> 0; a rule without an onset is the rule itself).
+    """
+
+    inner: MajorityRule | HysteresisRule | ForwardRule
+    margin: float = 0.5
+
+    def __post_init__(self) -> None:
+        if _check_cost("onset_margin", self.margin) == 0.0:
+            raise SpecError("onset_margin must be > 0 (0: use the rule itself, without an onset)")
+
+    @property
+    def name(self) -> str:
+        """The inner rule's name."""
+        return self.inner.name
+
+    def start(self, n_states: int) -> OnsetState:
+        """A new stream's state."""
+        return OnsetState(self.inner, float(self.margin), n_states)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The inner rule's description with ``"onset_margin": m``."""
+        return {**self.inner.to_dict(), "onset_margin": float(self.margin)}
+
+
+class OnsetState:
+    """One stream under :class:`OnsetRule`: unknown until the opening window.
+
+    Attributes
+    ----------
+    state : DecoderState or None
+        The inner rule's state, from the opening window on; None before it.
+    """
+
+    def __init__(self, inner: LabelRule, margin: float, n_states: int) -> None:
+        self.inner = inner
+        self.margin = margin
+        self.n_states = n_states
+        self.state: DecoderState | None = None
+
+    def update(self, scores: FloatArray) -> int:
+        """Take one window's (S,) log-scores; return the state to publish."""
+        if self.state is not None:
+            return self.state.update(scores)
+        s = _scores(scores, self.n_states)
+        top = int(np.argmax(s))
+        unknown = self.n_states - 1
+        if top == unknown:
+            return unknown
+        others = np.delete(s[:unknown], top)
+        if others.size and s[top] - others.max() < self.margin:
+            return unknown
+        self.state = self.inner.start(self.n_states)
+        return self.state.update(s)
+
+
+def onset_index(scores: ArrayLike, margin: float) -> int:
+    """The opening window of :class:`OnsetRule` in a (T, S) sequence (T: none opens it)."""
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] < 2:
+        raise SpecError(f"scores must be a (T, S) array with S >= 2, got shape {s.shape}")
+    classes = np.sort(s[:, :-1], axis=1)
+    lead = classes[:, -1] - classes[:, -2] if classes.shape[1] > 1 else np.inf
+    opens = (np.argmax(s, axis=1) != s.shape[1] - 1) & (lead >= margin)
+    return int(np.argmax(opens)) if opens.any() else s.shape[0]
+
+
 # ----------------------------------------------------------------- whole sequences
 
 
@@ -483,12 +574,15 @@ def decode(rule: LabelRule, scores: ArrayLike) -> IntArray:
 def rule_from_dict(spec: Mapping[str, Any]) -> LabelRule:
     """The rule that :meth:`LabelRule.to_dict` describes (a manifest's ``label_rule``).
 
+    An ``onset_margin`` above 0 opens the rule with :class:`OnsetRule`;
+    missing or 0, the rule opens on a stream's first window.
+
     Raises
     ------
     SpecError
         An unknown rule, a missing or unknown parameter, or one out of range.
     """
-    params = {k: v for k, v in spec.items() if k != "rule"}
+    params = {k: v for k, v in spec.items() if k not in ("rule", "onset_margin")}
     name = spec.get("rule")
     kinds: dict[str, type[MajorityRule] | type[HysteresisRule] | type[ForwardRule]] = {
         "majority": MajorityRule,
@@ -498,6 +592,10 @@ def rule_from_dict(spec: Mapping[str, Any]) -> LabelRule:
     if name not in kinds:
         raise SpecError(f"label rule must be one of {RULES}, got {name!r}")
     try:
-        return kinds[str(name)](**params)
+        rule = kinds[str(name)](**params)
     except TypeError as exc:
         raise SpecError(f"label rule {name!r}: {exc}") from None
+    onset = spec.get("onset_margin", 0.0)
+    if _check_cost("onset_margin", onset) == 0.0:
+        return rule
+    return OnsetRule(rule, float(onset))

@@ -11,7 +11,12 @@ file) by :mod:`motiond.trainer.segmental`.
 
 - A prediction whose window ends at feature frame k is held from step k on.
   Before a stream's first prediction (its first window) nothing is published
-  (:data:`~motiond.trainer.segmental.NOTHING`, wrong wherever annotated).
+  (:data:`~motiond.trainer.segmental.NOTHING`, wrong wherever annotated), and
+  nor is it before the stream's first class: the ``unknown`` a stream opens
+  with (the rule's onset, or rejected opening windows) is not a change, so a
+  ``publish_mode = "change"`` subscriber never receives it (docs/protocol.md).
+  It is wrong wherever annotated, no predicted segment, and the first class
+  is no published change.
 - Steps no span annotates are not scored.
 - A span of a class the bundle does not know is scored against ``unknown``:
   rejecting it is the right answer.
@@ -73,7 +78,7 @@ class Timeline:
     truth : list of T (str or None)
         The annotation; None where no span covers the step.
     published : list of T str
-        The label a subscriber holds; :data:`NOTHING` before the first.
+        The label a subscriber holds; :data:`NOTHING` before the first class.
     raw : list of T str
         The latest window's own nearest class (before the published-label
         rule and rejection).
@@ -113,11 +118,14 @@ def timeline(
         for k in range(first, last):
             truth[k] = label
     published, raw, confidence = [NOTHING] * steps, [NOTHING] * steps, [math.nan] * steps
+    opened = False
     for i, p in enumerate(predictions):
         first = min(max(p.frames - 1, 0), steps)
         last = steps if i + 1 == len(predictions) else min(predictions[i + 1].frames - 1, steps)
+        opened = opened or p.label != UNKNOWN
+        label = p.label if opened else NOTHING
         for k in range(first, last):
-            published[k], raw[k], confidence[k] = p.label, p.raw_label, p.margin
+            published[k], raw[k], confidence[k] = label, p.raw_label, p.margin
     return Timeline(file, rate, truth, published, raw, confidence)
 
 

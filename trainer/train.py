@@ -150,6 +150,10 @@ class TrainConfig:
         must lead.
     switch_cost : float
         The ``forward`` rule's switching cost (log-score).
+    onset_margin : float
+        The lead (log-score) by which the window that opens a stream's
+        first class must lead every other class (0: the first window's
+        label is published; :class:`~motiond.models.decoding.OnsetRule`).
     seed : int
         Segment selection seed.
     root_joint : str
@@ -213,6 +217,7 @@ class TrainConfig:
     hysteresis_margin: float = 1.0
     hysteresis_windows: int = 2
     switch_cost: float = 4.0
+    onset_margin: float = 0.5
     seed: int = 0
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
@@ -344,7 +349,10 @@ class TrainConfig:
             "hysteresis": {"margin": self.hysteresis_margin, "windows": self.hysteresis_windows},
             "forward": {"switch_cost": self.switch_cost},
         }
-        return {"rule": self.label_rule, **every[self.label_rule]}
+        spec = {"rule": self.label_rule, **every[self.label_rule]}
+        if self.onset_margin:
+            spec["onset_margin"] = self.onset_margin
+        return spec
 
     @property
     def window_frames(self) -> int:

@@ -82,6 +82,13 @@ def _add_rule_arguments(p: argparse.ArgumentParser, default: str) -> None:
         metavar="C",
         help=f"forward: the log-score a change of label costs ({default})",
     )
+    p.add_argument(
+        "--onset-margin",
+        type=float,
+        metavar="M",
+        help=f"the lead (log-score) of the window that opens a stream's first label; "
+        f"0: the first window's label ({default})",
+    )
 
 
 def _train_config(args: argparse.Namespace) -> Any:
@@ -100,6 +107,7 @@ def _train_config(args: argparse.Namespace) -> Any:
         "hysteresis_margin": args.hysteresis_margin,
         "hysteresis_windows": args.hysteresis_windows,
         "switch_cost": args.switch_cost,
+        "onset_margin": args.onset_margin,
         "projection_centres": args.centres,
         "root_joint": args.root_joint,
         "name": args.name,
@@ -182,6 +190,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         hysteresis_margin=args.hysteresis_margin,
         hysteresis_windows=args.hysteresis_windows,
         switch_cost=args.switch_cost,
+        onset_margin=args.onset_margin,
     )
     if args.continuous:
         from motiond.trainer.continuous import evaluate_continuous

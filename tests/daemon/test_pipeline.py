@@ -29,6 +29,7 @@ from motiond.models.decoding import (
     HysteresisRule,
     LabelRule,
     MajorityRule,
+    OnsetRule,
     decode,
     window_log_scores,
 )
@@ -274,7 +275,8 @@ def test_smoothing_and_publish_on_change(model: Recogniser, motions: dict[str, M
     every = _feed(Pipeline(model, UNSMOOTHED), "x", frames)
     changes = _feed(Pipeline(model, replace(UNSMOOTHED, publish_mode="change")), "x", frames)
     labels = [p.label for p in every]
-    runs = [lab for i, lab in enumerate(labels) if i == 0 or lab != labels[i - 1]]
+    # A stream's label starts as unknown, so the opening unknown is no change.
+    runs = [lab for i, lab in enumerate(labels) if lab != (labels[i - 1] if i else "unknown")]
     assert [p.label for p in changes] == runs
     assert [p.seq for p in changes] == list(range(len(changes)))
     smooth = _feed(Pipeline(model, PipelineSettings(rule="majority", smoothing=5)), "x", frames)
@@ -282,6 +284,44 @@ def test_smoothing_and_publish_on_change(model: Recogniser, motions: dict[str, M
     raw_flips = sum(a != b for a, b in itertools.pairwise(labels))
     assert flips <= raw_flips
     assert smooth[-1].label == "sit"
+
+
+def test_a_stream_opens_unknown_until_a_clear_window_and_change_mode_skips_it(
+    model: Recogniser, motions: dict[str, Motion]
+) -> None:
+    # A stream whose first window is less clear than a later one; an onset between them.
+    for a, b in itertools.permutations(sorted(motions), 2):
+        frames = np.concatenate(
+            [_model_frames(model, motions[a]), _model_frames(model, motions[b])]
+        )
+        plain = _feed(Pipeline(model, PipelineSettings(onset_margin=0.0)), "x", frames)
+        later = [p.margin for p in plain[1:] if p.margin > plain[0].margin and p.label != "unknown"]
+        if later:
+            break
+    assert later, "no held-out stream of the tiny bundle opens less clearly than it goes on"
+    onset = min(later)
+    every = _feed(Pipeline(model, PipelineSettings(onset_margin=onset)), "x", frames)
+    first = next(i for i, p in enumerate(every) if p.label != "unknown")
+    assert first >= 1
+    assert every[first].margin >= onset
+    assert every[first].label == every[first].raw_label
+    assert all(p.since == every[0].time_end for p in every[:first])
+    assert every[first].since == every[first].time_end
+    changes = _feed(
+        Pipeline(model, PipelineSettings(onset_margin=onset, publish_mode="change")), "x", frames
+    )
+    assert changes[0].label == every[first].label != "unknown"
+    assert (changes[0].seq, changes[0].frames) == (0, every[first].frames)
+    # After a restart (a sequence gap) the next window is sent whatever it is (unknown
+    # here, in the onset): the subscriber still holds the label from before.
+    pipe = Pipeline(model, PipelineSettings(onset_margin=onset, publish_mode="change"))
+    before, _, _ = pipe.process([FrameBlock("x", 0, 0.0, frames)])
+    after, _, _ = pipe.process([FrameBlock("x", 2, 100.0, frames)])
+    assert before[0].label == every[first].label
+    assert after[0].label == "unknown"
+    assert after[0].frames == every[0].frames
+    assert after[1].label == every[first].label
+    assert after[1].frames == every[first].frames
 
 
 def test_since_is_the_onset_of_the_published_label(
@@ -308,10 +348,18 @@ def test_since_is_the_onset_of_the_published_label(
 
 
 @pytest.mark.parametrize(
-    "rule", [MajorityRule(3), MajorityRule(1), HysteresisRule(0.5, 2), ForwardRule(2.0)]
+    ("rule", "onset"),
+    [
+        (MajorityRule(3), 0.0),
+        (MajorityRule(1), 0.0),
+        (HysteresisRule(0.5, 2), 0.0),
+        (ForwardRule(2.0), 0.0),
+        (HysteresisRule(1.0, 2), 1.5),
+        (MajorityRule(1), 3.0),
+    ],
 )
 def test_the_published_label_is_the_rule_over_the_windows_scores(
-    model: Recogniser, motions: dict[str, Motion], rule: LabelRule
+    model: Recogniser, motions: dict[str, Motion], rule: LabelRule, onset: float
 ) -> None:
     frames = np.concatenate(
         [_model_frames(model, motions["walk"]), _model_frames(model, motions["sit"])]
@@ -323,9 +371,12 @@ def test_the_published_label_is_the_rule_over_the_windows_scores(
         hysteresis_windows=getattr(rule, "windows", None) if name == "hysteresis" else None,
         hysteresis_margin=getattr(rule, "margin", None),
         switch_cost=getattr(rule, "switch_cost", None),
+        onset_margin=onset,
         top_k=len(model.classes),
     )
     pipe = Pipeline(model, cfg)
+    if onset:
+        rule = OnsetRule(rule, onset)  # type: ignore[arg-type]
     assert pipe.rule == rule
     preds = _feed(pipe, "x", frames)
     # The windows' evidence, rebuilt from what each prediction says.
@@ -336,19 +387,31 @@ def test_the_published_label_is_the_rule_over_the_windows_scores(
     want = [states[i] for i in decode(rule, window_log_scores(distances, rejected))]
     assert [p.label for p in preds] == want
     assert len(set(want)) >= 2
+    if onset:
+        # The stream opens unknown until a window's nearest class leads by the onset margin.
+        first = next(i for i, p in enumerate(preds) if p.label != "unknown")
+        assert preds[first].margin >= onset
+        assert all(rejected[i] or preds[i].margin < onset for i in range(first))
 
 
 def test_the_rule_defaults_to_the_bundles(model: Recogniser) -> None:
-    # The tiny bundle was trained with the defaults: hysteresis, a lead of 1.0 in 2 windows.
+    # The tiny bundle was trained with the defaults: hysteresis, a lead of 1.0 in 2
+    # windows, opened by a lead of 0.5.
     assert model.smoothing_windows == 5
-    assert model.label_rule == HysteresisRule(1.0, 2)
-    assert Pipeline(model).rule == HysteresisRule(1.0, 2)
-    assert Pipeline(model, UNSMOOTHED).rule == MajorityRule(1)
-    assert Pipeline(model, PipelineSettings(rule="majority")).rule == MajorityRule(5)
-    assert Pipeline(model, PipelineSettings(rule="forward")).rule == ForwardRule()
-    assert Pipeline(model, PipelineSettings(hysteresis_windows=3)).rule == (HysteresisRule(1.0, 3))
+    assert model.label_rule == OnsetRule(HysteresisRule(1.0, 2), 0.5)
+    assert Pipeline(model).rule == OnsetRule(HysteresisRule(1.0, 2), 0.5)
+    # The onset carries over to another rule, and a setting of 0 removes it.
+    assert Pipeline(model, UNSMOOTHED).rule == OnsetRule(MajorityRule(1), 0.5)
+    assert Pipeline(model, replace(UNSMOOTHED, onset_margin=0.0)).rule == MajorityRule(1)
+    assert Pipeline(model, PipelineSettings(onset_margin=2.0)).rule == (
+        OnsetRule(HysteresisRule(1.0, 2), 2.0)
+    )
+    plain = PipelineSettings(onset_margin=0.0)
+    assert Pipeline(model, replace(plain, rule="majority")).rule == MajorityRule(5)
+    assert Pipeline(model, replace(plain, rule="forward")).rule == ForwardRule()
+    assert Pipeline(model, replace(plain, hysteresis_windows=3)).rule == HysteresisRule(1.0, 3)
     # Settings of another rule than the one chosen are not used.
-    assert Pipeline(model, PipelineSettings(switch_cost=9.0, smoothing=2)).rule == (
+    assert Pipeline(model, replace(plain, switch_cost=9.0, smoothing=2)).rule == (
         HysteresisRule(1.0, 2)
     )
     forward = replace(model, manifest={**model.manifest, "label_rule": ForwardRule(6.0).to_dict()})
@@ -364,6 +427,8 @@ def test_the_rule_defaults_to_the_bundles(model: Recogniser) -> None:
         PipelineSettings(rule="vote")
     with pytest.raises(ConfigError, match="switch_cost"):
         PipelineSettings(switch_cost=-1.0)
+    with pytest.raises(ConfigError, match="onset_margin"):
+        PipelineSettings(onset_margin=float("nan"))
 
 
 def test_a_stream_of_rejected_windows_publishes_unknown_under_every_rule(

@@ -122,10 +122,12 @@ def test_publish_mode_change_sends_each_label_change_with_its_onset(
             paths = [p for p, _ in tiny_held_out]
             _, blocks = replay_as_fast_as_taken(paths, server.ingest_endpoints[0], 3, 4, ctx)
             every = offline(tiny_bundle, replace(config, publish_mode="every"), blocks)
+            # A stream's label starts as unknown: its opening unknown is no change.
             runs = {
-                s: [w for i, w in enumerate(v) if i == 0 or w.label != v[i - 1].label]
+                s: [w for i, w in enumerate(v) if w.label != (v[i - 1].label if i else "unknown")]
                 for s, v in every.items()
             }
+            runs = {s: v for s, v in runs.items() if v}
             n = sum(len(v) for v in runs.values())
             sub.collect(lambda: len(sub.motion) >= n, what=f"{n} label changes")
             got = sub.by_stream()

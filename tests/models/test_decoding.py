@@ -18,11 +18,13 @@ from motiond.models.decoding import (
     ForwardRule,
     HysteresisRule,
     MajorityRule,
+    OnsetRule,
     decode,
     distance_log_scores,
     forward_batch,
     hysteresis_batch,
     majority_batch,
+    onset_index,
     rule_from_dict,
     window_log_scores,
     with_unknown,
@@ -175,9 +177,67 @@ def test_a_switching_cost_trades_latency_for_steadiness() -> None:
     assert int(np.argmax(slow[10:] == 1)) > first
 
 
+inner_rules = st.sampled_from([MajorityRule(3), HysteresisRule(1.0, 2), ForwardRule(2.0)])
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(2, 4).flatmap(
+        lambda s: st.integers(0, 25).flatmap(
+            lambda t: arrays(np.float64, (t, s), elements=st.integers(-6, 0).map(float))
+        )
+    ),
+    inner_rules,
+    st.sampled_from([0.5, 1.0, 3.0]),
+)
+def test_an_onset_publishes_unknown_then_runs_the_rule_from_the_opening_window(
+    scores: np.ndarray, inner: MajorityRule | HysteresisRule | ForwardRule, margin: float
+) -> None:
+    unknown = scores.shape[1] - 1
+    streamed = decode(OnsetRule(inner, margin), scores)
+    i = onset_index(scores, margin)
+    # Streaming equals the batch description: unknown, then the rule as from a first window.
+    assert list(streamed[:i]) == [unknown] * i
+    np.testing.assert_array_equal(streamed[i:], decode(inner, scores[i:]))
+    # The opening window is the first whose argmax, a class, leads every other class by margin.
+    for j, row in enumerate(scores[: i + 1]):
+        top = int(np.argmax(row))
+        others = np.delete(row[:unknown], top) if top != unknown else row
+        opens = top != unknown and (others.size == 0 or row[top] - others.max() >= margin)
+        assert opens == (j == i)
+    if i < len(scores):
+        assert streamed[i] == int(np.argmax(scores[i])) != unknown
+
+
+def test_an_onset_waits_for_a_clear_window_and_then_follows_the_rule() -> None:
+    # Two classes and unknown: an unclear first window (a lead of 0.2), then class 1 clearly.
+    s = np.array([[-1.0, -1.2, -5.0], [-2.0, -0.5, -5.0], [-0.4, -2.0, -5.0], [-0.2, -3.0, -5.0]])
+    assert list(decode(HysteresisRule(1.0, 2), s)) == [0, 0, 0, 0]  # opens on the unclear 0
+    assert list(decode(OnsetRule(HysteresisRule(1.0, 2), 0.5), s)) == [2, 1, 1, 0]
+    # A rejected window never opens a stream, however clear.
+    rejected = np.array([[-4.6, -4.6, -0.01], [-0.1, -3.0, -5.0]])
+    assert list(decode(OnsetRule(MajorityRule(1), 0.5), rejected)) == [2, 0]
+
+
 def test_rules_round_trip_and_refuse_bad_parameters() -> None:
-    for rule in (MajorityRule(3), HysteresisRule(1.5, 2), ForwardRule(4.0)):
+    for rule in (
+        MajorityRule(3),
+        HysteresisRule(1.5, 2),
+        ForwardRule(4.0),
+        OnsetRule(HysteresisRule(1.0, 2), 0.5),
+    ):
         assert rule_from_dict(rule.to_dict()) == rule
+    # No onset, or an onset of 0, is the rule itself.
+    assert rule_from_dict({"rule": "majority", "windows": 2, "onset_margin": 0}) == MajorityRule(2)
+    assert OnsetRule(ForwardRule(1.0), 0.7).to_dict() == {
+        "rule": "forward",
+        "switch_cost": 1.0,
+        "onset_margin": 0.7,
+    }
+    with pytest.raises(SpecError, match="onset_margin"):
+        rule_from_dict({"rule": "majority", "windows": 2, "onset_margin": -1})
+    with pytest.raises(SpecError, match="onset_margin must be > 0"):
+        OnsetRule(MajorityRule(2), 0.0)
     with pytest.raises(SpecError, match="label rule must be one of"):
         rule_from_dict({"rule": "vote"})
     with pytest.raises(SpecError, match="label rule 'forward'"):

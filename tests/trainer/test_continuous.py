@@ -38,6 +38,11 @@ def test_the_timeline_holds_each_prediction_until_the_next() -> None:
     assert tl.published == [NOTHING, NOTHING, "a", "a", "a", "b", "b", "b"]
     assert math.isnan(tl.confidence[0])
     assert tl.confidence[2:] == [0.5] * 6
+    # The unknown a stream opens with is nothing published; an unknown after a class is.
+    preds = [pred(1, "unknown"), pred(3, "a"), pred(5, "unknown"), pred(6, "b")]
+    tl = timeline("f", [(0.0, 0.8, "a")], preds, 8, 10.0)
+    assert tl.published == [NOTHING, NOTHING, "a", "a", "unknown", "b", "b", "b"]
+    assert tl.raw[:2] == ["unknown", "unknown"]  # the windows themselves, as they came
 
 
 def test_whole_files_publish_what_the_clip_evaluation_publishes(

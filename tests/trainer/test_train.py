@@ -472,15 +472,28 @@ def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> Non
 
 def test_the_label_rule_is_recorded_in_the_manifest_and_checked(tiny_bundle: Path) -> None:
     model = load_recogniser(tiny_bundle)
-    assert model.manifest["label_rule"] == {"rule": "hysteresis", "margin": 1.0, "windows": 2}
+    assert model.manifest["label_rule"] == {
+        "rule": "hysteresis",
+        "margin": 1.0,
+        "windows": 2,
+        "onset_margin": 0.5,
+    }
+    # No onset: the rule's own parameters only (what older bundles hold).
+    assert TrainConfig(onset_margin=0.0).label_rule_spec() == {
+        "rule": "hysteresis",
+        "margin": 1.0,
+        "windows": 2,
+    }
+    with pytest.raises(ConfigError, match="onset_margin"):
+        TrainConfig(onset_margin=-0.5)
     assert TrainConfig(label_rule="forward", switch_cost=3.0).label_rule_spec() == {
         "rule": "forward",
         "switch_cost": 3.0,
+        "onset_margin": 0.5,
     }
-    assert TrainConfig(label_rule="majority", smoothing_windows=3).label_rule_spec() == {
-        "rule": "majority",
-        "windows": 3,
-    }
+    assert TrainConfig(
+        label_rule="majority", smoothing_windows=3, onset_margin=1.0
+    ).label_rule_spec() == {"rule": "majority", "windows": 3, "onset_margin": 1.0}
     with pytest.raises(ConfigError, match="hysteresis_windows"):
         TrainConfig(hysteresis_windows=0)
     with pytest.raises(ConfigError, match="label_rule must be one of"):
