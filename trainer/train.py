@@ -60,7 +60,7 @@ from motiond.models.recogniser import (
     recogniser_from_files,
 )
 from motiond.models.recognition import BLOCKS, DescriptorSpec, window_descriptors, window_sums
-from motiond.trainer.augment import SPEED_RANGE, change_speed, mirror
+from motiond.trainer.augment import SPEED_RANGE, change_speed, mirror, mirror_pairs
 from motiond.trainer.centres import reduce_centres, reduce_reconstruction
 from motiond.trainer.classfit import fit_class_models
 from motiond.trainer.crossfit import (
@@ -185,6 +185,8 @@ class TrainConfig:
         (left and right exchanged), ``speed`` (each copy so far also played
         at every ``augment_speeds`` factor). The GPDM fits, the
         preprocessing and the graph stay those of the trials themselves.
+        A trial whose skeleton has no left/right pair of joints is not
+        mirrored (the manifest counts those trials).
     augment_speeds : tuple of float
         The speed factors of ``speed``.
     augment_fits : bool
@@ -225,7 +227,7 @@ class TrainConfig:
     crossfit_rounds: int = 0
     crossfit_init: str = "full"
     crossfit_align: bool = False
-    augment: tuple[str, ...] = ()
+    augment: tuple[str, ...] = ("mirror",)
     augment_speeds: tuple[float, ...] = (0.8, 1.25)
     augment_fits: bool = False
     mirror_axis: str = "x"
@@ -658,6 +660,14 @@ def train(
     rows, labels, groups = [], [], []
     space_index = {space: i for i, space in enumerate(models)}
     n_augmented = 0
+    mirrors = "mirror" in cfg.augment
+    unmirrored = sorted(str(it) for it in items if mirrors and not _sided(loaded[it]))
+    if unmirrored:
+        logger.warning(
+            "%d trials have no left/right pair of joints and are not mirrored (e.g. %s)",
+            len(unmirrored),
+            unmirrored[0],
+        )
     for it in items:
         # The trial, then its augmented copies: same label, same group (a copy is
         # never the "other trial" its source's threshold is calibrated against).
@@ -699,6 +709,7 @@ def train(
     manifest["training"]["augment"] = {
         "copies": _copy_names(cfg),
         "prototypes": n_augmented,
+        "unmirrored": len(unmirrored),
     }
     manifest["training"]["per_class"] = {
         c: {
@@ -728,6 +739,15 @@ def _copy_names(cfg: TrainConfig) -> list[str]:
     return names[1:]
 
 
+def _sided(motion: Motion) -> bool:
+    """Whether the skeleton has a left/right pair of joints that ``mirror`` exchanges."""
+    try:
+        pairs = mirror_pairs(motion.channels)
+    except SpecError:
+        return True  # sided, but unmirrorable: augmenting it says why
+    return any(a != b for a, b in pairs.items())
+
+
 def _augmented_features(
     item: LabelledFile,
     motion: Motion,
@@ -745,7 +765,11 @@ def _augmented_features(
     """
     layout = (prep.input_channels_, prep.root_order_, prep.up_axis_, prep.rate_)
     out = []
-    for name in _copy_names(cfg):
+    names = _copy_names(cfg)
+    if "mirror" in cfg.augment and not _sided(motion):
+        # No side to exchange: the "mirror image" would only flip midline rotations.
+        names = [n for n in names if "mirror" not in n]
+    for name in names:
         key = ("augment", str(item), name, cfg.mirror_axis, *layout)
         if cache is not None and key in cache:
             out.append(cache[key])

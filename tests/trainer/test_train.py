@@ -15,6 +15,7 @@ from motiond.daemon.protocol import FrameBlock
 from motiond.errors import BundleError, ConfigError, SpecError
 from motiond.io.loader import load_motion
 from motiond.models.motion import Motion
+from motiond.models.preprocess import Preprocessor
 from motiond.models.recogniser import load_recogniser
 from motiond.models.recognition import window_descriptors, window_sums
 from motiond.trainer.augment import change_speed, mirror
@@ -23,7 +24,13 @@ from motiond.trainer.crossfit import crossfit_plan
 from motiond.trainer.evaluate import evaluate
 from motiond.trainer.gpdm import fit_costs
 from motiond.trainer.labelled import LabelledFile, find_labelled
-from motiond.trainer.train import TrainConfig, train, train_bundle
+from motiond.trainer.train import (
+    TrainConfig,
+    _augmented_features,
+    _sided,
+    train,
+    train_bundle,
+)
 
 pytestmark = pytest.mark.data
 
@@ -289,7 +296,11 @@ def test_augmented_copies_add_prototypes_and_leave_the_fits(quick: tuple) -> Non
     assert aug.manifest["training"]["prototypes"] == n_plain + copies["prototypes"]
     assert copies["prototypes"] > 4 * n_plain  # slower copies give more windows, faster fewer
     assert aug.manifest["training"]["config"]["augment"] == ("mirror", "speed")
-    assert plain.manifest["training"]["augment"] == {"copies": [], "prototypes": 0}
+    assert plain.manifest["training"]["augment"] == {
+        "copies": [],
+        "prototypes": 0,
+        "unmirrored": 0,
+    }
     # Each copy's windows are prototypes of the trial's class: distance 0 to it.
     item = items[0]
     for transform in (mirror, lambda m: change_speed(mirror(m), 1.25)):
@@ -434,6 +445,32 @@ def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
     assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100
 
 
+def test_a_skeleton_without_sides_is_not_mirrored(quick: tuple) -> None:
+    items, _ = quick
+    motion = items[0].load()
+    assert _sided(motion)
+    # The CMU side prefixes renamed: no joint's swapped name is another joint.
+    unsided = {
+        j: ({"l": "a", "r": "b"}[j[0]] + j[1:] if j[0] in "lr" and j != "root" else j)
+        for j in motion.rotation_orders
+    }
+    renamed = Motion(
+        motion.frames,
+        tuple(f"{unsided.get(j, j)}.{a}" for j, a in (c.rsplit(".", 1) for c in motion.channels)),
+        motion.frame_rate,
+        rotation_orders={unsided[j]: o for j, o in motion.rotation_orders.items()},
+        up_axis=motion.up_axis,
+    )
+    assert len(set(renamed.channels)) == len(renamed.channels)
+    assert not _sided(renamed)
+    cfg = replace(QUICK, augment=("mirror", "speed"), augment_speeds=(0.8,))
+    prep = Preprocessor(exclude_joints=()).fit([renamed])
+    copies = _augmented_features(items[0], renamed, prep, cfg)
+    assert len(copies) == 1  # the speed copy only, no mirror image nor its speed copy
+    np.testing.assert_allclose(copies[0], prep.features(change_speed(renamed, 0.8)))
+    assert len(_augmented_features(items[0], motion, Preprocessor().fit([motion]), cfg)) == 3
+
+
 def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> None:
     golf, sit = (
         find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=[c])[:2] for c in ("golf", "sit")
@@ -453,11 +490,12 @@ def test_train_learns_from_each_span_alone(cmu_dir: Path, tmp_path: Path) -> Non
         lat, fit = _latents_and_fit(model, model.preprocessor.features(motion))
         return window_descriptors(model.spec, window_sums(lat, model.spec.window, hop, extras=fit))
 
-    # The prototypes are the windows of each span as a trial piece of its own.
-    assert trained.manifest["training"]["prototypes"] == sum(
+    # The prototypes are the windows of each span as a trial piece of its own (and
+    # of its mirror image, as many).
+    assert trained.manifest["training"]["prototypes"] == 2 * sum(
         descriptors(it.load()).shape[0] for it in items
     )
-    assert trained.manifest["training"]["per_class"]["sit"]["prototypes"] == sum(
+    assert trained.manifest["training"]["per_class"]["sit"]["prototypes"] == 2 * sum(
         descriptors(it.load()).shape[0] for it in items if it.label == "sit"
     )
     assert f"{golf[0].path}[2-3.7 s]" in trained.manifest["training"]["files"]
