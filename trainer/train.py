@@ -185,8 +185,9 @@ class TrainConfig:
         (left and right exchanged), ``speed`` (each copy so far also played
         at every ``augment_speeds`` factor). The GPDM fits, the
         preprocessing and the graph stay those of the trials themselves.
-        A trial whose skeleton has no left/right pair of joints is not
-        mirrored (the manifest counts those trials).
+        A trial whose skeleton has no left/right pair of joints, or whose
+        two sides carry different channels, is not mirrored (the manifest
+        counts those trials).
     augment_speeds : tuple of float
         The speed factors of ``speed``.
     augment_fits : bool
@@ -661,12 +662,14 @@ def train(
     space_index = {space: i for i, space in enumerate(models)}
     n_augmented = 0
     mirrors = "mirror" in cfg.augment
-    unmirrored = sorted(str(it) for it in items if mirrors and not _sided(loaded[it]))
+    why = {str(it): _unmirrorable(loaded[it]) for it in items} if mirrors else {}
+    unmirrored = sorted(name for name, reason in why.items() if reason)
     if unmirrored:
         logger.warning(
-            "%d trials have no left/right pair of joints and are not mirrored (e.g. %s)",
+            "%d trials are not mirrored; e.g. %s: %s",
             len(unmirrored),
             unmirrored[0],
+            why[unmirrored[0]],
         )
     for it in items:
         # The trial, then its augmented copies: same label, same group (a copy is
@@ -739,13 +742,20 @@ def _copy_names(cfg: TrainConfig) -> list[str]:
     return names[1:]
 
 
-def _sided(motion: Motion) -> bool:
-    """Whether the skeleton has a left/right pair of joints that ``mirror`` exchanges."""
+def _unmirrorable(motion: Motion) -> str | None:
+    """Why ``mirror`` leaves the trial alone, or None when it mirrors it.
+
+    A skeleton without a left/right pair of joints has no side to exchange
+    (its "mirror image" would only flip midline rotations); one whose sides
+    carry different channels cannot be exchanged without losing a column.
+    """
     try:
         pairs = mirror_pairs(motion.channels)
-    except SpecError:
-        return True  # sided, but unmirrorable: augmenting it says why
-    return any(a != b for a, b in pairs.items())
+    except SpecError as exc:
+        return str(exc)
+    if all(a == b for a, b in pairs.items()):
+        return "no left/right pair of joints (l/r, Left/Right or L/R prefixes)"
+    return None
 
 
 def _augmented_features(
@@ -766,8 +776,7 @@ def _augmented_features(
     layout = (prep.input_channels_, prep.root_order_, prep.up_axis_, prep.rate_)
     out = []
     names = _copy_names(cfg)
-    if "mirror" in cfg.augment and not _sided(motion):
-        # No side to exchange: the "mirror image" would only flip midline rotations.
+    if "mirror" in cfg.augment and _unmirrorable(motion):
         names = [n for n in names if "mirror" not in n]
     for name in names:
         key = ("augment", str(item), name, cfg.mirror_axis, *layout)

@@ -27,7 +27,7 @@ from motiond.trainer.labelled import LabelledFile, find_labelled
 from motiond.trainer.train import (
     TrainConfig,
     _augmented_features,
-    _sided,
+    _unmirrorable,
     train,
     train_bundle,
 )
@@ -445,10 +445,10 @@ def test_paper_mode_has_one_shared_space(cmu_dir: Path, tmp_path: Path) -> None:
     assert 0 < trained.manifest["training"]["fits"]["shared"]["frames_used"] <= 100
 
 
-def test_a_skeleton_without_sides_is_not_mirrored(quick: tuple) -> None:
+def test_a_skeleton_that_cannot_be_mirrored_is_not(quick: tuple) -> None:
     items, _ = quick
     motion = items[0].load()
-    assert _sided(motion)
+    assert _unmirrorable(motion) is None
     # The CMU side prefixes renamed: no joint's swapped name is another joint.
     unsided = {
         j: ({"l": "a", "r": "b"}[j[0]] + j[1:] if j[0] in "lr" and j != "root" else j)
@@ -462,7 +462,16 @@ def test_a_skeleton_without_sides_is_not_mirrored(quick: tuple) -> None:
         up_axis=motion.up_axis,
     )
     assert len(set(renamed.channels)) == len(renamed.channels)
-    assert not _sided(renamed)
+    assert "no left/right pair" in str(_unmirrorable(renamed))
+    # A side without its counterpart's channels: not mirrored either, and it says why.
+    lopsided = Motion(
+        motion.frames[:, :-1],
+        motion.channels[:-1],
+        motion.frame_rate,
+        rotation_orders=motion.rotation_orders,
+        up_axis=motion.up_axis,
+    )
+    assert "has no mirror channel" in str(_unmirrorable(lopsided))
     cfg = replace(QUICK, augment=("mirror", "speed"), augment_speeds=(0.8,))
     prep = Preprocessor(exclude_joints=()).fit([renamed])
     copies = _augmented_features(items[0], renamed, prep, cfg)
