@@ -273,6 +273,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--rules", help="only these rules (comma-separated)")
     ap.add_argument(
+        "--hop",
+        type=float,
+        default=None,
+        help="seconds between a stream's windows in the pipeline (default: the bundle's)",
+    )
+    ap.add_argument(
         "--onset",
         default="0",
         help="comma-separated onset_margin values, each with every rule of the grid "
@@ -311,6 +317,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             hysteresis_windows=rule.get("windows") if rule["rule"] == "hysteresis" else None,
             switch_cost=rule.get("switch_cost"),
             onset_margin=onset,
+            hop=None if args.hop is None else max(1, round(args.hop * model.rate)),
         )
         ev = evaluate_continuous(model, streams, settings=settings)
         rows.append(Row(rule, ev))
