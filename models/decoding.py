@@ -40,8 +40,8 @@ key of a rule's description): until a stream's first class is published it
 publishes unknown, and the first class is that of the first window whose
 argmax is a class leading every other class by at least the onset margin
 (log-score: the window is accepted, and its ``margin`` on the wire, the
-distance to the second-nearest class minus the nearest, is at least that). From that window on
-the rule runs as it would from a stream's first window. A stream's opening
+distance to the second-nearest class minus the nearest, is at least that).
+From that window on the rule runs as it would from a stream's first window. A stream's opening
 windows often show the standing or turning that begins most motions, which
 any class fits about equally well; the margin waits for the motion itself.
 
