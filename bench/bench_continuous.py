@@ -29,6 +29,7 @@ Run from the repository root (training ~4-5 min on 2 cores)::
     .venv/bin/python bench/bench_continuous.py --model build/bench-continuous/bundle --plot
     .venv/bin/python bench/bench_continuous.py --rounds 20 --max-frames 150   # quick look
     .venv/bin/python bench/bench_continuous.py --model M --onset 0,0.5,1   # with onsets
+    .venv/bin/python bench/bench_continuous.py --metric within --out build/bc-within
 """
 
 from __future__ import annotations
@@ -273,6 +274,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--rules", help="only these rules (comma-separated)")
     ap.add_argument(
+        "--metric",
+        default="euclidean",
+        help="the trained bundle's matcher metric (euclidean, the training default, or within)",
+    )
+    ap.add_argument(
+        "--neighbours",
+        type=int,
+        default=1,
+        help="the trained bundle's nearest prototypes per class (1, the training default)",
+    )
+    ap.add_argument(
         "--hop",
         type=float,
         default=None,
@@ -294,7 +306,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         items = find_labelled([data / "cmu", data / "cmu-more"], tables)
         bundle = out / "bundle"
         t0 = time.perf_counter()
-        cfg = TrainConfig(gpdm_rounds=args.rounds, max_frames=args.max_frames, n_jobs=args.jobs)
+        cfg = TrainConfig(
+            gpdm_rounds=args.rounds,
+            max_frames=args.max_frames,
+            n_jobs=args.jobs,
+            metric=args.metric,
+            neighbours=args.neighbours,
+        )
         train_bundle(bundle, items, cfg, overwrite=True)
         print(f"trained {bundle} on {len(items)} trials in {time.perf_counter() - t0:.0f} s")
     else:

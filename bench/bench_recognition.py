@@ -33,6 +33,8 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --blocks default,invariants+centroid+fit
     .venv/bin/python bench/bench_recognition.py --modes motiond --augment none,mirror,mirror+speed
     .venv/bin/python bench/bench_recognition.py --folders cmu,cmu-more --split cmu:cmu-more
+    .venv/bin/python bench/bench_recognition.py --modes motiond --metric euclidean,within
+    .venv/bin/python bench/bench_recognition.py --modes motiond --neighbours 1,5
     .venv/bin/python bench/bench_recognition.py --modes motiond --dump build/windows.npz
 
 ``--dump`` writes every test file's window evidence (per window the distance
@@ -243,6 +245,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sharing its GPDM fits (default: the training default only)",
     )
     parser.add_argument(
+        "--metric",
+        default=None,
+        help="comma-separated matcher metrics (euclidean, within), each a variant sharing "
+        "every fit (default: the training default only)",
+    )
+    parser.add_argument(
+        "--neighbours",
+        default=None,
+        help="comma-separated matcher neighbours (k nearest prototypes per class), each a "
+        "variant sharing every fit (default: the training default only)",
+    )
+    parser.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -285,6 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ),
         ),
         axis(args.augment, augment_choice),
+        axis(args.metric, lambda v: (f"/{v}", {"metric": v})),
+        axis(args.neighbours, lambda v: (f"/k{v}", {"neighbours": int(v)})),
     ]
     # Variant name -> (mode, its training-setting overrides).
     variants: dict[str, tuple[str, dict[str, Any]]] = {

@@ -3,7 +3,14 @@
 :class:`PrototypeMatcher` stores the descriptors of training windows (the
 prototypes; :mod:`motiond.models.recognition` computes them), normalises
 columns (z-score, or the paper's division by the column maximum), and scores
-a window by its distance to the nearest prototype of each class. Per-class
+a window by its distance to each class: the mean distance to the class's
+``neighbours`` nearest prototypes (1: the nearest prototype). The
+distance is Euclidean in the normalised columns, or (``metric="within"``)
+Euclidean after a linear map learned from the prototypes,
+:func:`within_class_transform`: the pooled within-class covariance's inverse
+square root (the Mahalanobis distance of linear discriminant analysis), so
+that directions along which windows of one class vary little count more
+than directions along which every class spreads. Per-class
 rejection thresholds are calibrated on the training windows: a class's
 threshold is ``mean + k std`` of its prototypes' distances to the nearest
 prototype of the same class from *another* trial (a window's neighbours in
@@ -27,12 +34,21 @@ from numpy.typing import ArrayLike, NDArray
 from motiond.errors import NotFittedError, SpecError
 from motiond.types import FloatArray, IntArray
 
-__all__ = ["NORMALIZATIONS", "UNKNOWN", "Match", "PrototypeMatcher"]
+__all__ = [
+    "METRICS",
+    "NORMALIZATIONS",
+    "UNKNOWN",
+    "Match",
+    "PrototypeMatcher",
+    "within_class_transform",
+]
 
 #: Label of a window that no class claims.
 UNKNOWN: Final = "unknown"
 #: Column normalisations of :class:`PrototypeMatcher`.
 NORMALIZATIONS: Final = ("zscore", "max")
+#: Distances of :class:`PrototypeMatcher`.
+METRICS: Final = ("euclidean", "within")
 #: Prototypes per block of the threshold calibration's distances.
 _CALIBRATION_ROWS: Final = 1024
 
@@ -91,8 +107,20 @@ class PrototypeMatcher:
     rejection_k : float
         Threshold of class c: mean + ``rejection_k`` std of the calibration
         distances of c's prototypes.
+    metric : str
+        One of :data:`METRICS`: ``"euclidean"`` (distances between
+        normalised descriptors) or ``"within"`` (after
+        :func:`within_class_transform`, learned from the prototypes).
+    shrinkage : float
+        In [0, 1]: with ``"within"``, how far the within-class covariance is
+        pulled towards a multiple of the identity (0: not at all; 1: the
+        Euclidean distance, up to scale).
+    neighbours : int
+        k >= 1: a window's distance to a class is the mean of its distances
+        to the class's k nearest prototypes (all of them in a class of fewer;
+        1: the nearest prototype). Thresholds are calibrated the same way.
 
-    Both are checked by :meth:`fit` and :meth:`from_arrays`, not on
+    All are checked by :meth:`fit` and :meth:`from_arrays`, not on
     construction (the scikit-learn convention).
 
     Attributes
@@ -106,6 +134,10 @@ class PrototypeMatcher:
         Divides every centred column.
     prototypes_ : (P, G) float array
         Normalised descriptors, sorted by class.
+    transform_ : (G, G) float array
+        Distances are taken between normalised descriptors times this
+        matrix: the identity (``"euclidean"``) or
+        :func:`within_class_transform` of the prototypes (``"within"``).
     proto_class_ : (P,) int array
         Class index of each prototype (non-decreasing).
     thresholds_ : (C,) float array
@@ -115,10 +147,14 @@ class PrototypeMatcher:
 
     normalization: str = "zscore"
     rejection_k: float = 5.0
+    metric: str = "euclidean"
+    shrinkage: float = 0.0
+    neighbours: int = 1
     classes_: tuple[str, ...] = field(init=False, default=())
     mean_: FloatArray = field(init=False, repr=False)
     scale_: FloatArray = field(init=False, repr=False)
     prototypes_: FloatArray = field(init=False, repr=False)
+    transform_: FloatArray = field(init=False, repr=False)
     proto_class_: IntArray = field(init=False, repr=False)
     thresholds_: FloatArray = field(init=False, repr=False)
     calibration_: FloatArray = field(init=False, repr=False)
@@ -130,6 +166,13 @@ class PrototypeMatcher:
             )
         if not np.isfinite(self.rejection_k) or self.rejection_k < 0:
             raise SpecError(f"rejection_k must be a finite number >= 0, got {self.rejection_k}")
+        if self.metric not in METRICS:
+            raise SpecError(f"metric must be one of {METRICS}, got {self.metric!r}")
+        if not 0.0 <= self.shrinkage <= 1.0:
+            raise SpecError(f"shrinkage must be in [0, 1], got {self.shrinkage}")
+        k = self.neighbours
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+            raise SpecError(f"neighbours must be an integer >= 1, got {k!r}")
 
     def fit(
         self,
@@ -188,6 +231,12 @@ class PrototypeMatcher:
         self.scale_ = scale
         self.prototypes_ = (x[order] - mean) / scale
         self.proto_class_ = cls[order]
+        if self.metric == "within":
+            self.transform_ = within_class_transform(
+                self.prototypes_, self.proto_class_, len(classes), self.shrinkage
+            )
+        else:
+            self.transform_ = np.eye(x.shape[1])
         self._segments()
         self.calibration_, self.thresholds_ = self._calibrate(np.array(grp)[order])
         return self
@@ -198,11 +247,16 @@ class PrototypeMatcher:
         if (counts == 0).any():
             raise SpecError("every class needs at least one prototype")
         self._starts = np.r_[0, np.cumsum(counts)[:-1]]
+        self._stops = np.cumsum(counts)
+        # The identity is skipped, so Euclidean matching stays what it was.
+        g = self.prototypes_.shape[1]
+        self._identity = bool(np.array_equal(self.transform_, np.eye(g)))
+        self._mapped = self.prototypes_ if self._identity else self.prototypes_ @ self.transform_
         # Matching runs in float32: faster than float64 for the one
         # (n, G) x (G, P) product that dominates it (docs/decisions.md); the
         # squared distances keep ~7 digits, far more than separates classes.
-        self._proto32 = np.ascontiguousarray(self.prototypes_.T, dtype=np.float32)
-        self._sq32 = np.einsum("pg,pg->p", self.prototypes_, self.prototypes_).astype(np.float32)
+        self._proto32 = np.ascontiguousarray(self._mapped.T, dtype=np.float32)
+        self._sq32 = np.einsum("pg,pg->p", self._mapped, self._mapped).astype(np.float32)
 
     def _calibrate(self, groups: NDArray[np.str_]) -> tuple[FloatArray, FloatArray]:
         c = len(self.classes_)
@@ -212,7 +266,7 @@ class PrototypeMatcher:
             if len(idx) < 2:
                 calib[j] = (0.0, 0.0)
                 continue
-            p = self.prototypes_[idx]
+            p = self._mapped[idx]
             g = groups[idx]
             one_group = len(set(g.tolist())) < 2
             near = np.empty(len(idx))
@@ -225,7 +279,7 @@ class PrototypeMatcher:
                     d[np.arange(stop - start), np.arange(start, stop)] = np.inf
                 else:
                     d[g[start:stop, None] == g[None, :]] = np.inf
-                near[start:stop] = d.min(axis=1)
+                near[start:stop] = _mean_of_nearest(d, self.neighbours)
             near = near[np.isfinite(near)]
             calib[j] = (near.mean(), near.std())
         return calib, calib[:, 0] + self.rejection_k * calib[:, 1]
@@ -252,13 +306,23 @@ class PrototypeMatcher:
         g = self.prototypes_.shape[1]
         if x.ndim != 2 or x.shape[1] != g:
             raise SpecError(f"descriptors must be (n, {g}), got shape {x.shape}")
-        z = ((x - self.mean_) / self.scale_).astype(np.float32)
+        zn = (x - self.mean_) / self.scale_
+        z = (zn if self._identity else zn @ self.transform_).astype(np.float32)
         d2 = z @ self._proto32
         d2 *= -2.0
         d2 += self._sq32
-        per_class = np.minimum.reduceat(d2, self._starts, axis=1).astype(np.float64)
-        per_class += np.einsum("ng,ng->n", z, z, dtype=np.float64)[:, None]
-        out: FloatArray = np.sqrt(np.maximum(per_class, 0.0))
+        zz = np.einsum("ng,ng->n", z, z, dtype=np.float64)[:, None]
+        if self.neighbours == 1:
+            per_class = np.minimum.reduceat(d2, self._starts, axis=1).astype(np.float64)
+            per_class += zz
+            out: FloatArray = np.sqrt(np.maximum(per_class, 0.0))
+            return out
+        out = np.empty((x.shape[0], len(self.classes_)))
+        for j, (start, stop) in enumerate(zip(self._starts, self._stops, strict=True)):
+            seg = d2[:, start:stop]
+            k = min(self.neighbours, stop - start)
+            near = np.partition(seg, k - 1, axis=1)[:, :k] if k < stop - start else seg
+            out[:, j] = np.sqrt(np.maximum(near.astype(np.float64) + zz, 0.0)).mean(axis=1)
         return out
 
     def match(self, descriptors: ArrayLike, *, reject: bool = True) -> Match:
@@ -293,6 +357,7 @@ class PrototypeMatcher:
             "center": self.mean_,
             "scale": self.scale_,
             "prototypes": self.prototypes_,
+            "transform": self.transform_,
             "proto_class": self.proto_class_.astype(np.int64),
             "thresholds": self.thresholds_,
             "calibration": self.calibration_,
@@ -300,9 +365,19 @@ class PrototypeMatcher:
 
     @classmethod
     def from_arrays(
-        cls, arrays: Mapping[str, NDArray[Any]], *, normalization: str, rejection_k: float
+        cls,
+        arrays: Mapping[str, NDArray[Any]],
+        *,
+        normalization: str,
+        rejection_k: float,
+        metric: str = "euclidean",
+        shrinkage: float = 0.0,
+        neighbours: int = 1,
     ) -> PrototypeMatcher:
         """Inverse of :meth:`to_arrays`.
+
+        Arrays without ``"transform"`` (bundles from before the learned
+        metric) match with the identity.
 
         Raises
         ------
@@ -322,7 +397,13 @@ class PrototypeMatcher:
         missing = [k for k in need if k not in arrays]
         if missing:
             raise SpecError(f"prototype arrays lack {missing}")
-        m = cls(normalization=normalization, rejection_k=rejection_k)
+        m = cls(
+            normalization=normalization,
+            rejection_k=rejection_k,
+            metric=metric,
+            shrinkage=shrinkage,
+            neighbours=neighbours,
+        )
         m._check_params()
         m.classes_ = tuple(str(c) for c in arrays["classes"].tolist())
         m.mean_ = np.asarray(arrays["center"], dtype=np.float64)
@@ -333,8 +414,15 @@ class PrototypeMatcher:
         m.calibration_ = np.asarray(arrays["calibration"], dtype=np.float64)
         g = m.prototypes_.shape[1] if m.prototypes_.ndim == 2 else -1
         c = len(m.classes_)
+        m.transform_ = (
+            np.asarray(arrays["transform"], dtype=np.float64)
+            if "transform" in arrays
+            else np.eye(max(g, 0))
+        )
         if (
             g < 1
+            or m.transform_.shape != (g, g)
+            or not np.isfinite(m.transform_).all()
             or m.mean_.shape != (g,)
             or m.scale_.shape != (g,)
             or m.proto_class_.shape != (m.prototypes_.shape[0],)
@@ -345,6 +433,75 @@ class PrototypeMatcher:
             raise SpecError("prototype arrays are inconsistent (shapes or class order)")
         m._segments()
         return m
+
+
+def within_class_transform(
+    z: ArrayLike, classes: ArrayLike, n_classes: int, shrinkage: float = 0.0
+) -> FloatArray:
+    """The linear map of the ``"within"`` metric, learned from labelled descriptors.
+
+    ``S`` is the pooled within-class covariance of ``z`` (each row minus
+    its class mean, all rows together), shrunk as
+    ``(1 - shrinkage) S + shrinkage tr(S) / G I``; the map is ``S^(-1/2)``
+    (symmetric), scaled so that the mapped rows' mean squared distance from
+    their mean is G, as for z-scored columns: distances keep the scale the
+    label rules' margins are set in.
+
+    Parameters
+    ----------
+    z : (P, G) float array
+        Normalised descriptors.
+    classes : (P,) int array
+        Class index of each row, in ``range(n_classes)``.
+    n_classes : int
+        C.
+    shrinkage : float
+        In [0, 1].
+
+    Returns
+    -------
+    (G, G) float array
+
+    Notes
+    -----
+    A column constant over every row (a z-scored column of 0s) keeps unit
+    variance, as Euclidean matching treats it; eigenvalues below 1e-9 of the
+    largest are raised to that, so collinear columns cannot blow a direction
+    up without bound.
+    """
+    x = np.asarray(z, dtype=np.float64)
+    cls = np.asarray(classes, dtype=np.intp)
+    p, g = x.shape
+    counts = np.bincount(cls, minlength=n_classes).astype(np.float64)
+    means = np.zeros((n_classes, g))
+    np.add.at(means, cls, x)
+    means /= np.maximum(counts, 1.0)[:, None]
+    r = x - means[cls]
+    s = r.T @ r / max(p, 1)
+    constant = np.ptp(x, axis=0) == 0.0
+    s[constant, :] = 0.0
+    s[:, constant] = 0.0
+    s[constant, constant] = 1.0
+    s = (1.0 - shrinkage) * s + shrinkage * (np.trace(s) / g) * np.eye(g)
+    ev, v = np.linalg.eigh(s)
+    ev = np.maximum(ev, 1e-9 * max(float(ev.max()), 1e-300))
+    t: FloatArray = (v / np.sqrt(ev)) @ v.T
+    centred = (x - x.mean(axis=0)) @ t
+    spread = float(np.einsum("pg,pg->", centred, centred)) / max(p, 1)
+    if spread > 0.0:
+        t *= np.sqrt(g / spread)
+    return t
+
+
+def _mean_of_nearest(d: FloatArray, k: int) -> FloatArray:
+    """(n,) mean of each row's k smallest finite entries (inf: none is finite)."""
+    k = min(k, d.shape[1])
+    part = np.partition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else d
+    finite = np.isfinite(part)
+    count = finite.sum(axis=1)
+    total = np.where(finite, part, 0.0).sum(axis=1)
+    out: FloatArray = np.where(count > 0, total / np.maximum(count, 1), np.inf)
+    return out
 
 
 def _sq_dist(a: FloatArray, b: FloatArray) -> FloatArray:

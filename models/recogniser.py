@@ -229,6 +229,9 @@ def recogniser_from_files(
             arrays,
             normalization=str(match["normalization"]),
             rejection_k=float(match["rejection_k"]),
+            metric=str(match.get("metric", "euclidean")),
+            shrinkage=float(match.get("shrinkage", 0.0)),
+            neighbours=int(match.get("neighbours", 1)),
         )
         input_rate = float(manifest["input_frame_rate"])
         q = int(manifest["latent_dims"])

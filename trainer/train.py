@@ -47,7 +47,7 @@ from motiond import __version__
 from motiond.errors import ConfigError, SpecError
 from motiond.models.bundle import arrays_to_npz, write_bundle
 from motiond.models.decoding import RULES, rule_from_dict
-from motiond.models.matching import PrototypeMatcher
+from motiond.models.matching import METRICS, PrototypeMatcher
 from motiond.models.motion import Motion
 from motiond.models.preprocess import DEFAULT_EXCLUDED_JOINTS, Preprocessor
 from motiond.models.projection import load_session, run_projection, run_projection_fit
@@ -136,6 +136,17 @@ class TrainConfig:
         them); used only with the ``fit`` block.
     rejection_k : float
         Thresholds at mean + k std of the calibration distances.
+    metric : str
+        The matcher's distance (:data:`~motiond.models.matching.METRICS`):
+        ``within`` (whitened by the prototypes' pooled within-class
+        covariance, :func:`~motiond.models.matching.within_class_transform`)
+        or ``euclidean`` (the default, and the paper's).
+    metric_shrinkage : float
+        In [0, 1]: the ``within`` metric's shrinkage of the covariance
+        towards the identity.
+    neighbours : int
+        A window's distance to a class is its mean distance to the class's
+        k nearest prototypes (1: the nearest prototype).
     smoothing_windows : int
         Windows of the ``majority`` rule (the published label is the
         majority of a stream's last k; 1: none; recorded in the manifest).
@@ -215,6 +226,9 @@ class TrainConfig:
     descriptor_blocks: tuple[str, ...] = ()
     fit_centres: int = FIT_CENTRES
     rejection_k: float = 5.0
+    metric: str = "euclidean"
+    metric_shrinkage: float = 0.0
+    neighbours: int = 1
     smoothing_windows: int = 5
     label_rule: str = "hysteresis"
     hysteresis_margin: float = 1.0
@@ -277,6 +291,7 @@ class TrainConfig:
             "fit_centres",
             "crossfit_folds",
             "crossfit_rounds",
+            "neighbours",
         )
         for name in counts:
             v = getattr(self, name)
@@ -299,6 +314,11 @@ class TrainConfig:
         if isinstance(k, bool) or not isinstance(k, int | float) or not np.isfinite(k) or k < 0:
             # Checked here, not only by the matcher after minutes of fits.
             raise ConfigError(f"rejection_k must be a finite number >= 0, got {k!r}")
+        if self.metric not in METRICS:
+            raise ConfigError(f"metric must be one of {METRICS}, got {self.metric!r}")
+        m = self.metric_shrinkage
+        if isinstance(m, bool) or not isinstance(m, int | float) or not 0.0 <= m <= 1.0:
+            raise ConfigError(f"metric_shrinkage must be a number in [0, 1], got {m!r}")
         if self.n_jobs == 0:
             raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
         if self.crossfit_init not in CROSSFIT_INITS:
@@ -642,7 +662,13 @@ def train(
         "latent_dims": int(next(iter(models.values())).X_.shape[1]),
         "spaces": list(models),
         "features": spec.to_dict(),
-        "matching": {"normalization": cfg.normalization, "rejection_k": cfg.rejection_k},
+        "matching": {
+            "normalization": cfg.normalization,
+            "rejection_k": cfg.rejection_k,
+            "metric": cfg.metric,
+            "shrinkage": cfg.metric_shrinkage,
+            "neighbours": cfg.neighbours,
+        },
         "smoothing_windows": cfg.smoothing_windows,
         "label_rule": cfg.label_rule_spec(),
         "training": {
@@ -702,9 +728,13 @@ def train(
     missing = [c for c in classes if c not in set(labels)]
     if missing:
         raise ConfigError(f"classes {missing} have no trial as long as one window")
-    matcher = PrototypeMatcher(cfg.normalization, cfg.rejection_k).fit(
-        np.vstack(rows), labels, groups
-    )
+    matcher = PrototypeMatcher(
+        cfg.normalization,
+        cfg.rejection_k,
+        cfg.metric,
+        cfg.metric_shrinkage,
+        cfg.neighbours,
+    ).fit(np.vstack(rows), labels, groups)
     files[PROTOTYPES_FILE] = arrays_to_npz(matcher.to_arrays())
     manifest["classes"] = list(matcher.classes_)
     manifest["thresholds"] = dict(zip(matcher.classes_, matcher.thresholds_.tolist(), strict=True))
@@ -966,6 +996,7 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         f"mode        {m.get('mode')}: {n_spaces} latent space(s) of {m.get('latent_dims')} dims",
         f"features    {', '.join(feat.get('blocks', []))} ({feat.get('scale')} scale, "
         f"rule {feat.get('rule')}); {match.get('normalization')} columns, "
+        f"{match.get('metric', 'euclidean')} distance over {match.get('neighbours', 1)} nearest, "
         f"rejection at mean + {match.get('rejection_k')} std",
         f"input       {len(m.get('channels', []))} channels at {m.get('input_frame_rate')} Hz, "
         f"features at {m.get('frame_rate')} Hz",

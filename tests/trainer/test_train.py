@@ -58,6 +58,15 @@ def test_train_config_from_toml(tmp_path: Path) -> None:
     for bad in (-1.0, float("nan"), "5"):
         with pytest.raises(ConfigError, match="rejection_k"):
             TrainConfig(rejection_k=bad)  # type: ignore[arg-type]
+    assert TrainConfig().metric == "euclidean"
+    for bad in (0, -1, 1.5, "2"):
+        with pytest.raises(ConfigError, match="neighbours"):
+            TrainConfig(neighbours=bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="metric must be one of"):
+        TrainConfig(metric="cosine")
+    for bad in (-0.1, 1.5, "0", True):
+        with pytest.raises(ConfigError, match="metric_shrinkage"):
+            TrainConfig(metric_shrinkage=bad)  # type: ignore[arg-type]
     p.write_text('root_joint = "Hips"\nexclude_joints = ["LeftHand", "RightHand"]\n')
     cfg = TrainConfig.from_toml(p)
     assert (cfg.root_joint, cfg.exclude_joints) == ("Hips", ("LeftHand", "RightHand"))
@@ -111,6 +120,18 @@ def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> 
     assert m["hop"]["frames"] == 10
     assert m["training"]["n_files"] == len(m["training"]["files"]) > 0
     assert all(np.isfinite(v["objective"]) for v in m["training"]["fits"].values())
+    # Euclidean matching of the nearest prototype is the default.
+    assert m["matching"] == {
+        "normalization": "zscore",
+        "rejection_k": 5.0,
+        "metric": "euclidean",
+        "shrinkage": 0.0,
+        "neighbours": 1,
+    }
+    assert (model.matcher.metric, model.matcher.neighbours) == ("euclidean", 1)
+    np.testing.assert_array_equal(
+        model.matcher.transform_, np.eye(model.matcher.prototypes_.shape[1])
+    )
 
     broken = tmp_path / "broken"
     shutil.copytree(tiny_bundle, broken)
@@ -133,6 +154,34 @@ def test_bundle_manifest_and_verification(tiny_bundle: Path, tmp_path: Path) -> 
 def quick(cmu_dir: Path) -> tuple[list[LabelledFile], object]:
     items = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["golf", "sit"])
     return items, train(items[:-1], QUICK)
+
+
+def test_within_metric_bundle_matches_in_the_learned_space(quick: tuple, tmp_path: Path) -> None:
+    items, _ = quick
+    cfg = replace(QUICK, metric="within", neighbours=3, crossfit_folds=0)
+    trained = train_bundle(tmp_path / "within", items[:-1], cfg)
+    m = trained.manifest["matching"]
+    assert (m["metric"], m["shrinkage"], m["neighbours"]) == ("within", 0.0, 3)
+    matcher = load_recogniser(tmp_path / "within").matcher
+    assert (matcher.metric, matcher.neighbours) == ("within", 3)
+    assert not np.allclose(matcher.transform_, np.eye(matcher.transform_.shape[0]))
+    # A class's distance: the mean over its 3 nearest prototypes after the map.
+    rng = np.random.default_rng(0)
+    g = matcher.prototypes_.shape[1]
+    probe = matcher.mean_ + matcher.scale_ * (
+        matcher.prototypes_[:5] + 0.3 * rng.standard_normal((5, g))
+    )
+    mapped = (probe - matcher.mean_) / matcher.scale_ @ matcher.transform_
+    protos = matcher.prototypes_ @ matcher.transform_
+    d = np.sqrt(((mapped[:, None, :] - protos[None]) ** 2).sum(-1))
+    want = np.stack(
+        [
+            np.sort(d[:, matcher.proto_class_ == c], axis=1)[:, :3].mean(axis=1)
+            for c in range(len(matcher.classes_))
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(matcher.class_distances(probe), want, rtol=1e-3, atol=1e-3)
 
 
 def test_onnx_projection_equals_numpy_on_real_frames(quick: tuple) -> None:
