@@ -30,6 +30,7 @@ Run from the repository root (training ~4-5 min on 2 cores)::
     .venv/bin/python bench/bench_continuous.py --rounds 20 --max-frames 150   # quick look
     .venv/bin/python bench/bench_continuous.py --model M --onset 0,0.5,1   # with onsets
     .venv/bin/python bench/bench_continuous.py --metric within --out build/bc-within
+    .venv/bin/python bench/bench_continuous.py --metric within --metric-shrinkage 0.3
 """
 
 from __future__ import annotations
@@ -285,6 +286,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="the trained bundle's nearest prototypes per class (1, the training default)",
     )
     ap.add_argument(
+        "--metric-shrinkage",
+        type=float,
+        default=0.0,
+        help="the within metric's shrinkage in the trained bundle (0, the training default)",
+    )
+    ap.add_argument(
         "--hop",
         type=float,
         default=None,
@@ -312,6 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             n_jobs=args.jobs,
             metric=args.metric,
             neighbours=args.neighbours,
+            metric_shrinkage=args.metric_shrinkage,
         )
         train_bundle(bundle, items, cfg, overwrite=True)
         print(f"trained {bundle} on {len(items)} trials in {time.perf_counter() - t0:.0f} s")

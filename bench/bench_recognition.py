@@ -35,6 +35,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --folders cmu,cmu-more --split cmu:cmu-more
     .venv/bin/python bench/bench_recognition.py --modes motiond --metric euclidean,within
     .venv/bin/python bench/bench_recognition.py --modes motiond --neighbours 1,5
+    .venv/bin/python bench/bench_recognition.py --modes motiond --metric within --shrinkage 0,0.3
     .venv/bin/python bench/bench_recognition.py --modes motiond --dump build/windows.npz
 
 ``--dump`` writes every test file's window evidence (per window the distance
@@ -257,6 +258,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "variant sharing every fit (default: the training default only)",
     )
     parser.add_argument(
+        "--shrinkage",
+        default=None,
+        help="comma-separated metric_shrinkage values of the within metric, each a variant "
+        "sharing every fit (default: the training default only)",
+    )
+    parser.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -301,6 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         axis(args.augment, augment_choice),
         axis(args.metric, lambda v: (f"/{v}", {"metric": v})),
         axis(args.neighbours, lambda v: (f"/k{v}", {"neighbours": int(v)})),
+        axis(args.shrinkage, lambda v: (f"/s{v}", {"metric_shrinkage": float(v)})),
     ]
     # Variant name -> (mode, its training-setting overrides).
     variants: dict[str, tuple[str, dict[str, Any]]] = {
