@@ -36,6 +36,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_recognition.py --modes motiond --metric euclidean,within
     .venv/bin/python bench/bench_recognition.py --modes motiond --neighbours 1,5
     .venv/bin/python bench/bench_recognition.py --modes motiond --metric within --shrinkage 0,0.3
+    .venv/bin/python bench/bench_recognition.py --modes motiond --schedule restarted,carried:42
     .venv/bin/python bench/bench_recognition.py --modes motiond --dump build/windows.npz
 
 ``--dump`` writes every test file's window evidence (per window the distance
@@ -185,6 +186,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=30, help="GPDM rounds per fit")
     parser.add_argument("--max-frames", type=int, default=400, help="GPDM frame budget")
     parser.add_argument("--jobs", type=int, default=2, help="parallel GPDM fits")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="segment selection seed of the fits (another seed: another draw of the "
+        "frames each class is fitted on, the spread of the fit itself)",
+    )
     parser.add_argument("--no-rejection", action="store_true", help="never predict unknown")
     parser.add_argument("--folds", type=int, default=0, help="only the first N folds (0: all)")
     parser.add_argument(
@@ -264,6 +272,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sharing every fit (default: the training default only)",
     )
     parser.add_argument(
+        "--schedule",
+        default=None,
+        help="comma-separated GPDM schedules, each a variant with fits of its own: "
+        "'restarted' (SCG restarted every round, --rounds rounds) or 'carried:N' "
+        "(gpdm_warm_start, N rounds); e.g. restarted,carried:42",
+    )
+    parser.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -288,6 +303,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             "augment": tuple(n for n in names if n != "fits"),
         }
 
+    def schedule_choice(v: str) -> tuple[str, dict[str, Any]]:
+        if v == "restarted":
+            return "/restarted", {"gpdm_warm_start": False}
+        kind, _, rounds = v.partition(":")
+        if kind != "carried" or not rounds.isdigit():
+            parser.error(f"--schedule takes restarted or carried:N, got {v!r}")
+        return f"/carried{rounds}", {"gpdm_warm_start": True, "gpdm_rounds": int(rounds)}
+
     axes = [
         axis(args.centres, lambda v: (f"/c{v}", {"projection_centres": int(v)})),
         axis(args.crossfit_folds, lambda v: (f"/cf{v}", {"crossfit_folds": int(v)})),
@@ -309,6 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         axis(args.metric, lambda v: (f"/{v}", {"metric": v})),
         axis(args.neighbours, lambda v: (f"/k{v}", {"neighbours": int(v)})),
         axis(args.shrinkage, lambda v: (f"/s{v}", {"metric_shrinkage": float(v)})),
+        axis(args.schedule, schedule_choice),
     ]
     # Variant name -> (mode, its training-setting overrides).
     variants: dict[str, tuple[str, dict[str, Any]]] = {
@@ -379,11 +403,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             base_mode, overrides = variants[mode]
             extra.update(overrides)
             cfg = TrainConfig(
-                mode=base_mode,
-                gpdm_rounds=args.rounds,
-                max_frames=args.max_frames,
-                n_jobs=args.jobs,
-                **extra,
+                **{
+                    "mode": base_mode,
+                    "gpdm_rounds": args.rounds,
+                    "max_frames": args.max_frames,
+                    "n_jobs": args.jobs,
+                    "seed": args.seed,
+                    **extra,
+                }
             )
             trained = train(
                 train_items,

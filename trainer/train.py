@@ -118,6 +118,11 @@ class TrainConfig:
         Frames per GPDM fit (budget per class; the shared model's in paper mode).
     gpdm_rounds : int
         GPDM optimisation rounds (10 SCG iterations each).
+    gpdm_warm_start : bool
+        Carry SCG's search direction and scale across the rounds instead of
+        restarting it every round, as the reference does (the GPDM's
+        ``warm_start``). About 42 carried rounds end where 100 restarted ones
+        do, in 0.42 of the evaluations (docs/training.md, "Training time").
     bc_width_scale : float
         Width of the back-constraint pose kernel as a multiple of the median
         heuristic's inverse width (< 1: wider; see docs/training.md).
@@ -221,6 +226,7 @@ class TrainConfig:
     prototype_hop_seconds: float = 0.25
     max_frames: int = 400
     gpdm_rounds: int = 100
+    gpdm_warm_start: bool = False
     bc_width_scale: float = 0.25
     projection_centres: int = PROJECTION_CENTRES
     descriptor_blocks: tuple[str, ...] = ()
@@ -324,6 +330,10 @@ class TrainConfig:
         if self.crossfit_init not in CROSSFIT_INITS:
             raise ConfigError(
                 f"crossfit_init must be one of {CROSSFIT_INITS}, got {self.crossfit_init!r}"
+            )
+        if not isinstance(self.gpdm_warm_start, bool):
+            raise ConfigError(
+                f"gpdm_warm_start must be true or false, got {self.gpdm_warm_start!r}"
             )
         if not isinstance(self.crossfit_align, bool):
             raise ConfigError(f"crossfit_align must be true or false, got {self.crossfit_align!r}")
@@ -572,7 +582,11 @@ def train(
     models: dict[str, GPDM] = {}
     need: dict[str, list[np.ndarray]] = {}
     keys: dict[str, tuple[Any, ...]] = {}
-    gpdm_params = {"n_rounds": cfg.gpdm_rounds, "bc_width_scale": cfg.bc_width_scale}
+    gpdm_params = {
+        "n_rounds": cfg.gpdm_rounds,
+        "bc_width_scale": cfg.bc_width_scale,
+        "warm_start": cfg.gpdm_warm_start,
+    }
     settings_key = (
         cfg.rate,
         cfg.max_frames,

@@ -266,6 +266,33 @@ def test_without_crossfitting_prototypes_are_the_full_models_descriptors(quick: 
     np.testing.assert_allclose(d, 0.0, atol=1e-2)
 
 
+def test_the_carried_schedule_reaches_the_class_fits(quick: tuple) -> None:
+    items, restarted = quick
+    carried = train(items[:-1], replace(QUICK, gpdm_warm_start=True, crossfit_folds=0))
+    assert carried.manifest["training"]["config"]["gpdm_warm_start"] is True
+    golf = [it for it in items[:-1] if it.label == "golf"]
+    prep = carried.model.preprocessor
+    want = fit_class_models(
+        {"golf": [(prep.features(load_motion(it.path)) - prep.mean_) / prep.scale_ for it in golf]},
+        prep,
+        max_frames=QUICK.max_frames,
+        gpdm_params={
+            "n_rounds": QUICK.gpdm_rounds,
+            "bc_width_scale": QUICK.bc_width_scale,
+            "warm_start": True,
+        },
+        seed=QUICK.seed,
+    ).models["golf"]
+    got = carried.class_models["golf"]
+    assert got.warm_start
+    assert not restarted.class_models["golf"].warm_start
+    np.testing.assert_allclose(got.X_, want.X_, rtol=1e-9, atol=1e-12)
+    # Three rounds are enough for the two schedules to part.
+    assert not np.allclose(restarted.class_models["golf"].X_, want.X_, atol=1e-3)
+    with pytest.raises(ConfigError, match="gpdm_warm_start"):
+        TrainConfig(gpdm_warm_start="yes")  # type: ignore[arg-type]
+
+
 def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick: tuple) -> None:
     items, trained = quick  # cross-fitted by default
     assert trained.manifest["training"]["crossfit"]["fits"] == {"golf": 4, "sit": 3}
