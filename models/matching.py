@@ -319,10 +319,8 @@ class PrototypeMatcher:
             return out
         out = np.empty((x.shape[0], len(self.classes_)))
         for j, (start, stop) in enumerate(zip(self._starts, self._stops, strict=True)):
-            seg = d2[:, start:stop]
-            k = min(self.neighbours, stop - start)
-            near = np.partition(seg, k - 1, axis=1)[:, :k] if k < stop - start else seg
-            out[:, j] = np.sqrt(np.maximum(near.astype(np.float64) + zz, 0.0)).mean(axis=1)
+            near = _k_smallest(d2[:, start:stop], self.neighbours).astype(np.float64)
+            out[:, j] = np.sqrt(np.maximum(near + zz, 0.0)).mean(axis=1)
         return out
 
     def match(self, descriptors: ArrayLike, *, reject: bool = True) -> Match:
@@ -493,10 +491,15 @@ def within_class_transform(
     return t
 
 
+def _k_smallest(d: NDArray[Any], k: int) -> NDArray[Any]:
+    """(n, min(k, m)) the k smallest entries of each row of ``d`` (n, m), in no order."""
+    k = min(k, d.shape[1])
+    return np.partition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else d
+
+
 def _mean_of_nearest(d: FloatArray, k: int) -> FloatArray:
     """(n,) mean of each row's k smallest finite entries (inf: none is finite)."""
-    k = min(k, d.shape[1])
-    part = np.partition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else d
+    part = _k_smallest(d, k)
     finite = np.isfinite(part)
     count = finite.sum(axis=1)
     total = np.where(finite, part, 0.0).sum(axis=1)
