@@ -279,6 +279,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(gpdm_warm_start, N rounds); e.g. restarted,carried:42",
     )
     parser.add_argument(
+        "--coverage",
+        default=None,
+        help="comma-separated segment_coverage values (trial, subject), each a variant "
+        "with fits of its own (default: the training default only)",
+    )
+    parser.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -333,6 +339,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         axis(args.neighbours, lambda v: (f"/k{v}", {"neighbours": int(v)})),
         axis(args.shrinkage, lambda v: (f"/s{v}", {"metric_shrinkage": float(v)})),
         axis(args.schedule, schedule_choice),
+        axis(args.coverage, lambda v: (f"/{v}", {"segment_coverage": v})),
     ]
     # Variant name -> (mode, its training-setting overrides).
     variants: dict[str, tuple[str, dict[str, Any]]] = {

@@ -219,6 +219,7 @@ def fit_class_models(
     n_jobs: int = 1,
     scheduler: str | None = None,
     inits: Mapping[str, GPDM] | None = None,
+    groups: Mapping[str, Sequence[str]] | None = None,
 ) -> ClassModels:
     """Fit one GPDM per class on at most ``max_frames`` frames of each class.
 
@@ -247,6 +248,11 @@ def fit_class_models(
     inits : mapping of label -> GPDM, optional
         Warm starts: a fitted GPDM per label (``GPDM.fit(init=...)``), e.g.
         the full class model for a fit that holds some trials out.
+    groups : mapping of label -> sequence of str, optional
+        Each class's trials' groups (subjects), one per trial: the segment
+        selection covers the groups in turn
+        (:func:`~motiond.trainer.segments.select_segments`). A class
+        missing here covers its trials in a seeded order.
 
     Returns
     -------
@@ -277,6 +283,7 @@ def fit_class_models(
             min_segment_frames=min_segment_frames,
             min_frames=min_frames,
             seed=seed,
+            groups=(groups or {}).get(label),
         )
         chosen[label] = segs
         init = (inits or {}).get(label)

@@ -26,7 +26,14 @@ a seed:
    the whole trial.
 3. Coverage first: the trials are visited in a seeded random order and each
    gets one window while the budget allows, so every usable trial is
-   represented whenever ``B >= S_usable * min_segment_frames``.
+   represented whenever ``B >= S_usable * min_segment_frames``. Given the
+   trials' groups (their subjects, ``segment_coverage = "subject"``), the
+   order goes round the groups instead: the groups in a seeded order, each
+   group's trials in a seeded order, one trial of every group before a second
+   of any. When the budget covers only some trials, the people are then
+   spread as evenly as the budget allows, not in proportion to their trials
+   (a class of 43 dance trials, 28 of them of two dancers, covers 10 trials
+   at 400 frames).
 4. Then in proportion to duration: the next window goes to the trial with the
    largest ``c_i / (k_i + 1)`` (``k_i`` windows chosen so far; D'Hondt's rule,
    ties to the earlier trial) that still has a free window that fits the
@@ -101,6 +108,7 @@ def select_segments(
     min_segment_frames: int = DEFAULT_MIN_SEGMENT_FRAMES,
     min_frames: int = 3,
     seed: int = 0,
+    groups: Sequence[str] | None = None,
 ) -> tuple[Segment, ...]:
     """Contiguous segments of a class's trials with at most ``max_frames`` frames in all.
 
@@ -121,6 +129,10 @@ def select_segments(
         Shortest usable sequence (a GPDM of dynamics order p needs p + 1).
     seed : int
         Seeds the grid offsets, the coverage order and the in-trial phases.
+    groups : sequence of S str, optional
+        Each trial's group (its subject). Given, the coverage order goes
+        round the groups (rule 3); None: every trial is its own group, in a
+        seeded order.
 
     Returns
     -------
@@ -136,6 +148,10 @@ def select_segments(
         If no trial has ``min_frames`` frames.
     """
     t_all = _check_lengths(lengths)
+    if groups is not None and len(groups) != len(t_all):
+        raise SpecError(
+            f"groups must name one group per trial: {len(t_all)} trials, {len(groups)} groups"
+        )
     budget = check_int("max_frames", max_frames, 1, error=ConfigError)
     min_len = check_int("min_frames", min_frames, 1, error=ConfigError)
     check_int("seed", seed, 0, error=ConfigError)
@@ -176,7 +192,7 @@ def select_segments(
 
     chosen = dict.fromkeys(usable, 0)
     used = 0
-    for i in (usable[int(j)] for j in rng.permutation(len(usable))):
+    for i in _coverage_order(usable, groups, rng):
         if used + width[i] <= budget:
             chosen[i] = 1
             used += width[i]
@@ -206,6 +222,27 @@ def select_segments(
             if cell is not None:
                 run_start = run_end = cell
     return tuple(segments)
+
+
+def _coverage_order(
+    usable: list[int], groups: Sequence[str] | None, rng: np.random.Generator
+) -> list[int]:
+    """The order in which rule 3 gives trials their first window."""
+    if groups is None:
+        return [usable[int(j)] for j in rng.permutation(len(usable))]
+    members: dict[str, list[int]] = {}
+    for i in usable:
+        members.setdefault(str(groups[i]), []).append(i)
+    # Names sorted before the seeded shuffle: the groups' order depends on the seed alone.
+    names = sorted(members)
+    queues = [
+        [members[names[g]][int(j)] for j in rng.permutation(len(members[names[g]]))]
+        for g in rng.permutation(len(names))
+    ]
+    order: list[int] = []
+    for rank in range(max(len(q) for q in queues)):
+        order += [q[rank] for q in queues if rank < len(q)]
+    return order
 
 
 def _check_segments(lengths: Sequence[int], segments: Sequence[Segment]) -> None:

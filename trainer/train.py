@@ -89,6 +89,8 @@ logger = logging.getLogger("motiond.trainer.train")
 MODES = ("motiond", "paper")
 #: The augmentations of ``TrainConfig.augment``, in the order they are applied.
 AUGMENTATIONS = ("mirror", "speed")
+#: The choices of ``TrainConfig.segment_coverage``.
+SEGMENT_COVERAGES = ("trial", "subject")
 #: Default of ``TrainConfig.projection_centres`` (docs/training.md says why).
 PROJECTION_CENTRES = 200
 #: Default of ``TrainConfig.fit_centres`` (docs/training.md says why).
@@ -172,6 +174,12 @@ class TrainConfig:
         label is published; :class:`~motiond.models.decoding.OnsetRule`).
     seed : int
         Segment selection seed.
+    segment_coverage : str
+        What the segment selection covers first when a class's budget has
+        room for one segment of only some trials: ``"trial"`` (trials in a
+        seeded order) or ``"subject"`` (round the trials' subjects, one
+        trial of each before a second of any;
+        :func:`~motiond.trainer.segments.select_segments`).
     root_joint : str
         The joint whose translation and rotation are the body's (``root`` in
         CMU ASF/AMC; e.g. ``Hips`` in most BVH files).
@@ -242,6 +250,7 @@ class TrainConfig:
     switch_cost: float = 4.0
     onset_margin: float = 0.5
     seed: int = 0
+    segment_coverage: str = "trial"
     root_joint: str = "root"
     exclude_joints: tuple[str, ...] = DEFAULT_EXCLUDED_JOINTS
     crossfit_folds: int = 4
@@ -327,6 +336,11 @@ class TrainConfig:
             raise ConfigError(f"metric_shrinkage must be a number in [0, 1], got {m!r}")
         if self.n_jobs == 0:
             raise ConfigError("n_jobs must not be 0: 1 runs in this process, -1 uses every core")
+        if self.segment_coverage not in SEGMENT_COVERAGES:
+            raise ConfigError(
+                f"segment_coverage must be one of {SEGMENT_COVERAGES}, "
+                f"got {self.segment_coverage!r}"
+            )
         if self.crossfit_init not in CROSSFIT_INITS:
             raise ConfigError(
                 f"crossfit_init must be one of {CROSSFIT_INITS}, got {self.crossfit_init!r}"
@@ -474,6 +488,21 @@ def _distinct_names(
     return tuple(value)
 
 
+def _sequence_groups(
+    files: Mapping[str, Sequence[LabelledFile]],
+    copies: Mapping[LabelledFile, Sequence[np.ndarray]],
+) -> dict[str, list[str]]:
+    """Per fit, the subject of each sequence it is given.
+
+    The sequences are each file's features, then its copies in the fits
+    (``augment_fits``), in the order the fits' ``need`` lists them.
+    """
+    return {
+        name: [it.group for it in its for _ in range(1 + len(copies.get(it, ())))]
+        for name, its in files.items()
+    }
+
+
 def _recentred(model: GPDM, prep: Preprocessor, *, at_fit: bool = False) -> GPDM:
     """A class GPDM for features centred by ``prep``: ``mean_`` in raw feature units.
 
@@ -591,6 +620,7 @@ def train(
         cfg.rate,
         cfg.max_frames,
         cfg.seed,
+        cfg.segment_coverage,
         cfg.root_joint,
         cfg.exclude_joints,
         *sorted(gpdm_params.items()),
@@ -614,6 +644,7 @@ def train(
             ]
     fit_summary: dict[str, dict[str, Any]] = {}
     if need:
+        seq_groups = _sequence_groups({space: by_space[space] for space in need}, fit_copies)
         fitted = fit_class_models(
             need,
             prep,
@@ -621,11 +652,15 @@ def train(
             gpdm_params=gpdm_params,
             seed=cfg.seed,
             n_jobs=cfg.n_jobs,
+            groups=seq_groups if cfg.segment_coverage == "subject" else None,
         )
         for row in fitted.summary:
+            used = {seq_groups[row.label][seg.trial] for seg in fitted.segments[row.label]}
             fit_summary[row.label] = {
                 "frames_used": row.frames_used,
                 "frames_available": row.frames_available,
+                "trials_used": row.trials_used,
+                "subjects_used": len(used),
                 "objective": row.objective,
                 "seconds": round(row.seconds, 3),
             }
@@ -877,6 +912,7 @@ def _crossfit(
     rounds = ("scratch",) if scratch else cfg.crossfit_rounds
     fitted: dict[str, GPDM] = {}
     need: dict[str, list[np.ndarray]] = {}
+    kept: dict[str, list[LabelledFile]] = {}
     inits: dict[str, GPDM] = {}
     cache_keys: dict[str, tuple[Any, ...]] = {}
     for h in plan:
@@ -888,10 +924,10 @@ def _crossfit(
             fitted[name] = _recentred(model_cache[key], prep)
             continue
         held = set(h.held)
+        kept[name] = [it for it in by_space[h.space] if it.path not in held]
         need[name] = [
             (f - prep.mean_) / prep.scale_
-            for it in by_space[h.space]
-            if it.path not in held
+            for it in kept[name]
             for f in (feats[it], *fit_copies.get(it, ()))
         ]
         if not scratch:
@@ -906,6 +942,9 @@ def _crossfit(
             seed=cfg.seed,
             n_jobs=cfg.n_jobs,
             inits=inits or None,
+            groups=(
+                _sequence_groups(kept, fit_copies) if cfg.segment_coverage == "subject" else None
+            ),
         )
         for name in need:
             fitted[name] = out.models[name]
@@ -1021,7 +1060,8 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         f"{tr.get('prototypes')} prototypes",
         "",
         f"{'class':<12} {'files':>5} {'frames':>7} {'prototypes':>10} {'threshold':>9} "
-        f"{'gpdm frames':>11} {'objective':>10} {'centres':>7} {'proj rms':>8}",
+        f"{'gpdm frames':>11} {'trials':>6} {'people':>6} {'objective':>10} {'centres':>7} "
+        f"{'proj rms':>8}",
     ]
     fits = tr.get("fits", {})
     reduced = tr.get("centres", {})
@@ -1037,7 +1077,8 @@ def format_manifest(manifest: Mapping[str, Any]) -> str:
         lines.append(
             f"{c:<12} {pc.get('files', ''):>5} {pc.get('frames', ''):>7} "
             f"{pc.get('prototypes', ''):>10} {threshold:>9.3f} "
-            f"{fit.get('frames_used', ''):>11} {objective:>10} {red.get('after', ''):>7} {rms:>8}"
+            f"{fit.get('frames_used', ''):>11} {fit.get('trials_used', ''):>6} "
+            f"{fit.get('subjects_used', ''):>6} {objective:>10} {red.get('after', ''):>7} {rms:>8}"
         )
     if SHARED_SPACE in fits:
         f = fits[SHARED_SPACE]

@@ -116,6 +116,48 @@ def test_seed_changes_the_choice_and_is_reproducible() -> None:
     assert select_segments(lengths, 400, seed=2) == select_segments(list(lengths), 400, seed=2)
 
 
+def test_subject_coverage_spreads_the_budget_over_people() -> None:
+    # Subject a has 20 trials, b one, c two; room for five 40-frame windows.
+    lengths = [200] * 23
+    groups = ["a"] * 20 + ["b"] + ["c"] * 2
+    missed_b = 0
+    for seed in range(40):
+        segs = select_segments(lengths, 200, seed=seed, groups=groups)
+        _check_valid(lengths, segs)
+        trials = {s.trial for s in segs}
+        per = {g: sum(groups[i] == g for i in trials) for g in "abc"}
+        # Round the people: a, b, c, then a and c again.
+        assert per == {"a": 2, "b": 1, "c": 2}
+        assert segment_frames_total(segs) == 200
+        missed_b += 20 not in {s.trial for s in select_segments(lengths, 200, seed=seed)}
+    # Trials in a seeded order leave the one-trial subject out for most seeds.
+    assert missed_b > 20
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    lengths=lengths_st,
+    budget=st.integers(60, 3000),
+    seed=st.integers(0, 2**16),
+    names=st.lists(st.sampled_from("abcd"), min_size=16, max_size=16),
+)
+def test_subject_coverage_covers_every_subject_the_budget_allows(
+    lengths: list[int], budget: int, seed: int, names: list[str]
+) -> None:
+    groups = names[: len(lengths)]
+    segs = select_segments(lengths, budget, seed=seed, groups=groups)
+    _check_valid(lengths, segs)
+    assert segment_frames_total(segs) <= budget
+    usable = {i for i, t in enumerate(lengths) if t >= 3}
+    people = {groups[i] for i in usable}
+    if budget >= 60 * len(people):
+        # A window is at most 60 frames: one per person fits first.
+        assert {groups[s.trial] for s in segs} == people
+    if budget >= 40 * len(usable):
+        assert {s.trial for s in segs} == usable
+    assert select_segments(lengths, budget, seed=seed, groups=groups) == segs
+
+
 def test_held_out_masks_are_the_complement() -> None:
     lengths = [300, 90, 1000]
     segs = select_segments(lengths, 250, seed=5)
@@ -137,6 +179,8 @@ def test_errors_say_what_is_wrong() -> None:
         select_segments([2, 1], 100)
     with pytest.raises(SpecError, match="integers >= 0"):
         select_segments([10, -1], 100)
+    with pytest.raises(SpecError, match="one group per trial: 2 trials, 1 groups"):
+        select_segments([100, 100], 100, groups=["a"])
     with pytest.raises(SpecError, match="is not a non-empty run within trial 0"):
         take_segments([np.zeros((10, 2))], [Segment(0, 5, 11)])
     with pytest.raises(SpecError, match="names trial 3"):

@@ -28,6 +28,7 @@ from motiond.trainer.train import (
     TrainConfig,
     _augmented_features,
     _unmirrorable,
+    format_manifest,
     train,
     train_bundle,
 )
@@ -291,6 +292,44 @@ def test_the_carried_schedule_reaches_the_class_fits(quick: tuple) -> None:
     assert not np.allclose(restarted.class_models["golf"].X_, want.X_, atol=1e-3)
     with pytest.raises(ConfigError, match="gpdm_warm_start"):
         TrainConfig(gpdm_warm_start="yes")  # type: ignore[arg-type]
+
+
+def test_subject_coverage_reaches_the_class_fits(cmu_dir: Path) -> None:
+    # Eight walks of four people, five of them of one; 100 frames have room for
+    # two 40-frame segments. At seed 2 the trials' order picks two of the five.
+    walks = find_labelled(cmu_dir, cmu_dir / "INDEX.tsv", classes=["walk"])
+    assert len({it.group for it in walks}) == 4
+    by_trial = replace(QUICK, crossfit_folds=0, augment=(), seed=2)
+    fits = train(walks, by_trial).manifest["training"]["fits"]["walk"]
+    assert (fits["trials_used"], fits["subjects_used"]) == (2, 1)
+    cfg = replace(by_trial, segment_coverage="subject")
+    trained = train(walks, cfg)
+    fits = trained.manifest["training"]["fits"]["walk"]
+    assert (fits["trials_used"], fits["subjects_used"]) == (2, 2)
+    assert trained.manifest["training"]["config"]["segment_coverage"] == "subject"
+    header, row = (
+        line
+        for line in format_manifest(trained.manifest).splitlines()
+        if line.startswith(("class ", "walk "))
+    )
+    at = header.index(" people") + 1  # right-aligned under its heading
+    assert (row[at - 7 : at - 1].strip(), row[at : at + 6].strip()) == ("2", "2")
+    prep = trained.model.preprocessor
+    want = fit_class_models(
+        {
+            "walk": [
+                (prep.features(load_motion(it.path)) - prep.mean_) / prep.scale_ for it in walks
+            ]
+        },
+        prep,
+        max_frames=QUICK.max_frames,
+        gpdm_params={"n_rounds": QUICK.gpdm_rounds, "bc_width_scale": QUICK.bc_width_scale},
+        seed=cfg.seed,
+        groups={"walk": [it.group for it in walks]},
+    )
+    np.testing.assert_allclose(trained.class_models["walk"].X_, want.models["walk"].X_, atol=1e-9)
+    with pytest.raises(ConfigError, match="segment_coverage must be one of"):
+        TrainConfig(segment_coverage="person")
 
 
 def test_crossfitted_prototypes_come_from_models_that_never_saw_the_trial(quick: tuple) -> None:
