@@ -29,7 +29,7 @@ awk -F'\t' 'NR == 1 || $3 != "box"' "$MORE/INDEX.tsv" > "$WORK/train-more.tsv"
 
 if [ ! -f "$WORK/bundle/manifest.json" ]; then
   trials=$(awk -F'\t' 'NR > 1 && $3 != "skeleton"' "$WORK/train.tsv" "$WORK/train-more.tsv" | wc -l)
-  echo "== training on $trials trials of cmu/ and cmu-more/ (5-10 minutes on 2 cores)"
+  echo "== training on $trials trials of cmu/ and cmu-more/ (6-12 minutes on 2 cores)"
   "$BIN/motiond" train --data "$CMU" --labels "$WORK/train.tsv" \
     --data "$MORE" --labels "$WORK/train-more.tsv" --out "$WORK/bundle" \
     --jobs 2 --name cmu-demo --overwrite
